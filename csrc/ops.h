@@ -1,0 +1,48 @@
+// C++ entry points of msfnet-caffe's custom CPU operators. They are
+// registered as torch operators in the `msfnet_caffe` namespace by
+// register_ops.cpp; the C++ unit tests call them directly.
+#pragma once
+
+#include <ATen/core/Tensor.h>
+
+#include <cstdint>
+#include <string>
+#include <tuple>
+
+namespace msfnet_caffe {
+
+// Caffe's Correlation1D (DispNet fork). f1, f2: (N, C, H, W), same shape.
+// Returns (N, out_channels, out_height, out_width), see
+// correlation1d_geometry.h for the formulas.
+at::Tensor correlation1d_cpu(const at::Tensor& f1, const at::Tensor& f2,
+                             int64_t kernel_size, int64_t max_displacement,
+                             int64_t pad, int64_t stride_1, int64_t stride_2,
+                             int64_t single_direction, int64_t correlation_type,
+                             bool do_abs);
+
+// Gradients of correlation1d_cpu with respect to f1 and f2 (both contiguous
+// (N, C, H, W)) given the gradient of its output.
+std::tuple<at::Tensor, at::Tensor> correlation1d_backward_cpu(
+    const at::Tensor& grad_output, const at::Tensor& f1, const at::Tensor& f2,
+    int64_t kernel_size, int64_t max_displacement, int64_t pad,
+    int64_t stride_1, int64_t stride_2, int64_t single_direction,
+    int64_t correlation_type, bool do_abs);
+
+// Name of the instruction set whose Correlation1D kernels run on this CPU
+// ("avx512", "avx2" or "generic"); MSFNET_CAFFE_CPU_ISA may lower it.
+std::string correlation1d_cpu_isa();
+
+// Disparity warp: out[n, c, y, x] = feature[n, c, y, x - d[n, 0, y, x]],
+// linear along x; positions with x - d outside [0, W) are 0. feature:
+// (N, C, H, W), disparity: (N, 1, H, W). Returns (out (N, C, H, W),
+// valid (N, 1, H, W) with 1 where x - d is inside the image, else 0).
+std::tuple<at::Tensor, at::Tensor> disparity_warp_cpu(const at::Tensor& feature,
+                                                      const at::Tensor& disparity);
+
+// Gradients of disparity_warp_cpu's `out` with respect to feature and
+// disparity.
+std::tuple<at::Tensor, at::Tensor> disparity_warp_backward_cpu(
+    const at::Tensor& grad_output, const at::Tensor& feature,
+    const at::Tensor& disparity);
+
+}  // namespace msfnet_caffe

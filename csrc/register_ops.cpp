@@ -1,0 +1,30 @@
+// Operator schemas of the msfnet_caffe namespace and their CPU kernels.
+// Fake (meta) kernels, autograd and the reference CUDA kernels are
+// registered from Python (msfnet_caffe/ops), as PyTorch recommends for
+// custom operators.
+#include <torch/library.h>
+
+#include "ops.h"
+
+TORCH_LIBRARY(msfnet_caffe, m) {
+  m.def(
+      "correlation1d(Tensor f1, Tensor f2, int kernel_size, int max_displacement, "
+      "int pad, int stride_1, int stride_2, int single_direction, "
+      "int correlation_type, bool do_abs) -> Tensor");
+  m.def(
+      "correlation1d_backward(Tensor grad_output, Tensor f1, Tensor f2, "
+      "int kernel_size, int max_displacement, int pad, int stride_1, int stride_2, "
+      "int single_direction, int correlation_type, bool do_abs) -> (Tensor, Tensor)");
+  m.def("disparity_warp(Tensor feature, Tensor disparity) -> (Tensor, Tensor)");
+  m.def(
+      "disparity_warp_backward(Tensor grad_output, Tensor feature, Tensor disparity) "
+      "-> (Tensor, Tensor)");
+  m.def("correlation1d_cpu_isa() -> str", &msfnet_caffe::correlation1d_cpu_isa);
+}
+
+TORCH_LIBRARY_IMPL(msfnet_caffe, CPU, m) {
+  m.impl("correlation1d", &msfnet_caffe::correlation1d_cpu);
+  m.impl("correlation1d_backward", &msfnet_caffe::correlation1d_backward_cpu);
+  m.impl("disparity_warp", &msfnet_caffe::disparity_warp_cpu);
+  m.impl("disparity_warp_backward", &msfnet_caffe::disparity_warp_backward_cpu);
+}

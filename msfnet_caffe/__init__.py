@@ -1,0 +1,1 @@
+"""msfnet-caffe: a Caffe-faithful MSFNet on PyTorch."""

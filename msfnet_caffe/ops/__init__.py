@@ -1,0 +1,40 @@
+"""msfnet-caffe's custom operators: Correlation1D and the disparity warp.
+
+Importing this package loads the C++ operator library (``_library``) and then
+registers, from Python, what PyTorch expects there: fake kernels, autograd
+formulas and the pure-PyTorch references as CUDA kernels.
+"""
+from . import _library, correlation1d as _correlation1d_module, disparity_warp as _disparity_warp_module
+from .correlation1d import correlation1d
+from .disparity_warp import disparity_warp
+from .reference import (
+    correlation1d_backward_reference,
+    correlation1d_reference,
+    disparity_warp_backward_reference,
+    disparity_warp_reference,
+)
+from .shapes import Correlation1dGeometry, CorrelationType
+
+_library.load_library()
+_correlation1d_module.register()
+_disparity_warp_module.register()
+
+
+def cpu_isa() -> str:
+    """Instruction set of the Correlation1D CPU kernels in use: avx512, avx2 or generic."""
+    import torch
+
+    return torch.ops.msfnet_caffe.correlation1d_cpu_isa()
+
+
+__all__ = [
+    "Correlation1dGeometry",
+    "CorrelationType",
+    "correlation1d",
+    "correlation1d_backward_reference",
+    "correlation1d_reference",
+    "cpu_isa",
+    "disparity_warp",
+    "disparity_warp_backward_reference",
+    "disparity_warp_reference",
+]
