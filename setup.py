@@ -8,12 +8,20 @@ the build compiles against that torch:
 """
 import glob
 import os
+import sys
 
+import torch
 from setuptools import find_packages, setup
 from torch.utils.cpp_extension import BuildExtension, CppExtension
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 SOURCES = sorted(glob.glob(os.path.join("csrc", "*.cpp")))
+
+# With torch's OpenMP backend, at::parallel_for expands to an OpenMP pragma
+# inside our own translation units: without -fopenmp the kernels would run on
+# one thread whatever torch.set_num_threads says. The libgomp this links to is
+# the one torch already loaded (same soname), so torch's thread count governs.
+OPENMP_FLAGS = ["-fopenmp"] if torch.backends.openmp.is_available() and sys.platform.startswith("linux") else []
 
 setup(
     name="msfnet-caffe",
@@ -28,7 +36,8 @@ setup(
             "msfnet_caffe._C",
             SOURCES,
             include_dirs=[os.path.join(HERE, "csrc")],
-            extra_compile_args={"cxx": ["-O3", "-Wall"]},
+            extra_compile_args={"cxx": ["-O3", "-Wall"] + OPENMP_FLAGS},
+            extra_link_args=OPENMP_FLAGS,
         )
     ],
     cmdclass={"build_ext": BuildExtension.with_options(use_ninja=True)},

@@ -76,6 +76,10 @@ inline T scalar_abs(T v) {
 }
 
 inline int64_t min_i64(int64_t a, int64_t b) { return a < b ? a : b; }
+inline int64_t max_i64(int64_t a, int64_t b) { return a > b ? a : b; }
+// Floor and ceiling of a / b for b > 0 and any sign of a.
+inline int64_t floor_div(int64_t a, int64_t b) { return a >= 0 ? a / b : -((-a + b - 1) / b); }
+inline int64_t ceil_div(int64_t a, int64_t b) { return -floor_div(-a, b); }
 inline int64_t round_up(int64_t v, int64_t m) { return (v + m - 1) / m * m; }
 
 // Zero-initialised scratch memory, owned by one kernel call.
@@ -126,62 +130,61 @@ void fill_padded_rows(const Correlation1dGeometry& g, const RowLayout<T>& layout
   }
 }
 
-// prod[c][i] for displacements c in [c0, c0 + TileSize) over the span
-// (i = padded x - D), summing channels [ch0, ch1); accumulates into prod
-// unless `first`.
+// prod[c][i .. i + lanes) for displacements c in [c0, c0 + TileSize),
+// summing channels [ch0, ch1); accumulates into prod unless `first`.
 template <typename T, int TileSize, bool Subtract>
-void product_tile(const Correlation1dGeometry& g, const RowLayout<T>& layout,
-                  const T* f1_rows, const T* f2_rows, int64_t c0, int64_t ch0,
-                  int64_t ch1, bool first, T* prod) {
+inline void product_tile(const Correlation1dGeometry& g, const RowLayout<T>& layout,
+                         const T* f1_rows, const T* f2_rows, int64_t c0, int64_t ch0,
+                         int64_t ch1, bool first, int64_t i, T* prod) {
   typedef typename VectorOf<T>::type V;
-  constexpr int64_t lanes = RowLayout<T>::kLanes;
   const int64_t s2 = g.stride_2;
   const int64_t ld = layout.stride;
-  const T* a_base = f1_rows + layout.left + layout.first_x;
-  const T* b_base = f2_rows + layout.left + layout.first_x + g.displacement(c0);
-  for (int64_t i = 0; i < layout.span_rounded; i += lanes) {
-    V acc[TileSize];
+  V acc[TileSize];
+#pragma GCC unroll 16
+  for (int t = 0; t < TileSize; ++t) {
+    acc[t] = first ? V{} : load<V>(prod + (c0 + t) * layout.span_rounded + i);
+  }
+  const int64_t x = layout.left + layout.first_x + i;
+  const T* a = f1_rows + ch0 * ld + x;
+  const T* b = f2_rows + ch0 * ld + x + g.displacement(c0);
+  for (int64_t ch = ch0; ch < ch1; ++ch, a += ld, b += ld) {
+    const V va = load<V>(a);
 #pragma GCC unroll 16
     for (int t = 0; t < TileSize; ++t) {
-      acc[t] = first ? V{} : load<V>(prod + (c0 + t) * layout.span_rounded + i);
-    }
-    const T* a = a_base + ch0 * ld + i;
-    const T* b = b_base + ch0 * ld + i;
-    for (int64_t ch = ch0; ch < ch1; ++ch, a += ld, b += ld) {
-      const V va = load<V>(a);
-#pragma GCC unroll 16
-      for (int t = 0; t < TileSize; ++t) {
-        const V vb = load<V>(b + t * s2);
-        if (Subtract) {
-          acc[t] += vector_abs(va - vb);
-        } else {
-          acc[t] += va * vb;
-        }
+      const V vb = load<V>(b + t * s2);
+      if (Subtract) {
+        acc[t] += vector_abs(va - vb);
+      } else {
+        acc[t] += va * vb;
       }
     }
+  }
 #pragma GCC unroll 16
-    for (int t = 0; t < TileSize; ++t) {
-      store(prod + (c0 + t) * layout.span_rounded + i, acc[t]);
-    }
+  for (int t = 0; t < TileSize; ++t) {
+    store(prod + (c0 + t) * layout.span_rounded + i, acc[t]);
   }
 }
 
 template <typename T, bool Subtract>
 void row_products(const Correlation1dGeometry& g, const RowLayout<T>& layout,
                   const T* f1_rows, const T* f2_rows, T* prod) {
-  // Channel blocks keep the f1/f2 rows being reused inside the L1 cache.
+  constexpr int64_t lanes = RowLayout<T>::kLanes;
+  // Channel blocks, and all displacements of one x vector before the next,
+  // keep the f1/f2 values being reused in the L1 cache.
   const int64_t block = 32;
   for (int64_t ch0 = 0; ch0 < g.channels; ch0 += block) {
     const int64_t ch1 = min_i64(ch0 + block, g.channels);
     const bool first = ch0 == 0;
-    int64_t c = 0;
-    for (; c + kTile <= g.out_channels; c += kTile) {
-      product_tile<T, kTile, Subtract>(g, layout, f1_rows, f2_rows, c, ch0, ch1,
-                                       first, prod);
-    }
-    for (; c < g.out_channels; ++c) {
-      product_tile<T, 1, Subtract>(g, layout, f1_rows, f2_rows, c, ch0, ch1,
-                                   first, prod);
+    for (int64_t i = 0; i < layout.span_rounded; i += lanes) {
+      int64_t c = 0;
+      for (; c + kTile <= g.out_channels; c += kTile) {
+        product_tile<T, kTile, Subtract>(g, layout, f1_rows, f2_rows, c, ch0, ch1,
+                                         first, i, prod);
+      }
+      for (; c < g.out_channels; ++c) {
+        product_tile<T, 1, Subtract>(g, layout, f1_rows, f2_rows, c, ch0, ch1,
+                                     first, i, prod);
+      }
     }
   }
 }
@@ -316,7 +319,14 @@ void grad_f2_tile(const Correlation1dGeometry& g, const RowLayout<T>& layout,
       acc[t] = V{};
       if (Subtract) vb[t] = load<V>(f2_rows + (ch0 + t) * ld + x0 + i);
     }
-    for (int64_t c = 0; c < g.out_channels; ++c) {
+    // Only displacements whose G_c window [x2 - d_c, x2 - d_c + lanes)
+    // meets the span, where G is nonzero: skips the empty corners of the band.
+    const int64_t x2 = layout.f2_first_x + i;
+    const int64_t d_low = x2 - layout.first_x - layout.span + 1;
+    const int64_t d_high = x2 + lanes - 1 - layout.first_x;
+    const int64_t c_begin = max_i64(0, ceil_div(d_low, g.stride_2) - g.shift);
+    const int64_t c_end = min_i64(g.out_channels, floor_div(d_high, g.stride_2) - g.shift + 1);
+    for (int64_t c = c_begin; c < c_end; ++c) {
       const int64_t back = x0 + i - g.displacement(c);
       const V vg = load<V>(grad_rows + c * ld + back);
       const T* a = f1_rows + ch0 * ld + back;

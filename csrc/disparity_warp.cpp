@@ -37,10 +37,12 @@ void check_warp_inputs(const at::Tensor& feature, const at::Tensor& disparity) {
                     disparity.sizes());
 }
 
-// Sampling positions of one row, shared by every channel.
+// Sampling positions of one row, shared by every channel: the two columns
+// and their weights 1 - a and a; invalid positions keep weight 0.
 template <typename T>
 struct RowSamples {
-  explicit RowSamples(int64_t width) : left(width), right(width), weight(width), valid(width) {}
+  explicit RowSamples(int64_t width)
+      : left(width), right(width), weight_left(width), weight_right(width), valid(width) {}
   void compute(const T* disparity, int64_t stride, int64_t width) {
     for (int64_t x = 0; x < width; ++x) {
       const T x2 = static_cast<T>(x) - disparity[x * stride];
@@ -49,18 +51,34 @@ struct RowSamples {
       valid[x] = inside;
       if (inside) {
         const int64_t l = static_cast<int64_t>(std::floor(x2));
+        const T a = x2 - static_cast<T>(l);
         left[x] = l;
         right[x] = l + 1 < width ? l + 1 : width - 1;
-        weight[x] = x2 - static_cast<T>(l);
+        weight_left[x] = T(1) - a;
+        weight_right[x] = a;
       } else {
         left[x] = right[x] = 0;
-        weight[x] = T(0);
+        weight_left[x] = weight_right[x] = T(0);
       }
     }
   }
   std::vector<int64_t> left, right;
-  std::vector<T> weight;
-  std::vector<char> valid;
+  std::vector<T> weight_left, weight_right;
+  std::vector<unsigned char> valid;
+};
+
+// out_row[x] = valid ? (1 - a) F[L] + a F[R] : 0 for one channel; the
+// column stride is a template parameter so contiguous rows index directly.
+template <typename T, typename Stride>
+inline void warp_row(const RowSamples<T>& s, const T* f_row, Stride fw, int64_t width, T* o_row) {
+  for (int64_t x = 0; x < width; ++x) {
+    const T sampled = s.weight_left[x] * f_row[s.left[x] * fw] + s.weight_right[x] * f_row[s.right[x] * fw];
+    o_row[x] = s.valid[x] ? sampled : T(0);
+  }
+}
+
+struct UnitStride {
+  operator int64_t() const { return 1; }
 };
 
 }  // namespace
@@ -92,11 +110,10 @@ std::tuple<at::Tensor, at::Tensor> disparity_warp_cpu(const at::Tensor& feature,
         for (int64_t c = 0; c < C; ++c) {
           const scalar_t* f_row = f + n * fn + c * fc + y * fh;
           scalar_t* o_row = o + ((n * C + c) * H + y) * W;
-          for (int64_t x = 0; x < W; ++x) {
-            const scalar_t a = s.weight[x];
-            const scalar_t sampled =
-                (scalar_t(1) - a) * f_row[s.left[x] * fw] + a * f_row[s.right[x] * fw];
-            o_row[x] = s.valid[x] ? sampled : scalar_t(0);
+          if (fw == 1) {
+            warp_row(s, f_row, UnitStride{}, W, o_row);
+          } else {
+            warp_row(s, f_row, fw, W, o_row);
           }
         }
       }
@@ -132,6 +149,10 @@ std::tuple<at::Tensor, at::Tensor> disparity_warp_backward_cpu(
     const int64_t dn = disparity.stride(0), dh = disparity.stride(2), dw = disparity.stride(3);
     at::parallel_for(0, N * H, 1, [&](int64_t begin, int64_t end) {
       RowSamples<scalar_t> s(W);
+      // The right-hand contributions go to a separate row: with a smooth
+      // disparity R of x is L of x + 1, and adding both into one row would
+      // chain every update through the previous store.
+      std::vector<scalar_t> right_part(W);
       for (int64_t row = begin; row < end; ++row) {
         const int64_t n = row / H, y = row % H;
         s.compute(d + n * dn + y * dh, dw, W);
@@ -141,16 +162,16 @@ std::tuple<at::Tensor, at::Tensor> disparity_warp_backward_cpu(
           const scalar_t* g_row = g + n * gn + c * gc + y * gh;
           const scalar_t* f_row = f + n * fn + c * fc + y * fh;
           scalar_t* gf_row = gf + ((n * C + c) * H + y) * W;
-          for (int64_t x = 0; x < W; ++x) gf_row[x] = scalar_t(0);
+          for (int64_t x = 0; x < W; ++x) gf_row[x] = right_part[x] = scalar_t(0);
           for (int64_t x = 0; x < W; ++x) {
             if (!s.valid[x]) continue;
             const scalar_t go = g_row[x * gw];
-            const scalar_t a = s.weight[x];
             const int64_t l = s.left[x], r = s.right[x];
-            gf_row[l] += (scalar_t(1) - a) * go;
-            gf_row[r] += a * go;
+            gf_row[l] += s.weight_left[x] * go;
+            right_part[r] += s.weight_right[x] * go;
             gd_row[x] -= go * (f_row[r * fw] - f_row[l * fw]);
           }
+          for (int64_t x = 0; x < W; ++x) gf_row[x] += right_part[x];
         }
       }
     });
