@@ -15,7 +15,7 @@
 #
 #   import torch
 #   torch.ops.load_library("build/cmake/libmsfnet_caffe_ops.so")
-#   torch.ops.msfnet_caffe.correlation1d_cpu_isa()
+#   torch.ops.msfnet_caffe.cpu_isa()
 #
 # Options:
 #   MSFNET_CAFFE_BUILD_TESTS  build and register the C++ unit tests (ON)
@@ -61,9 +61,10 @@ message(STATUS "msfnet_caffe_ops: torch libraries in ${MSFNET_CAFFE_TORCH_LIB_DI
 # setup.py build only.
 set(MSFNET_CAFFE_OPS_SOURCES
   csrc/correlation1d.cpp
-  csrc/correlation1d_kernels_generic.cpp
-  csrc/correlation1d_kernels_avx2.cpp
-  csrc/correlation1d_kernels_avx512.cpp
+  csrc/cpu_isa.cpp
+  csrc/cpu_kernels_generic.cpp
+  csrc/cpu_kernels_avx2.cpp
+  csrc/cpu_kernels_avx512.cpp
   csrc/disparity_warp.cpp
   csrc/register_ops.cpp
 )

@@ -5,45 +5,26 @@
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 
-#include <cstdlib>
-#include <cstring>
-
 #include "checks.h"
 #include "correlation1d_kernels.h"
+#include "cpu_isa.h"
 
 namespace msfnet_caffe {
 namespace {
 
 constexpr const char* kOp = "correlation1d";
 
-// Best instruction set the CPU supports, capped by MSFNET_CAFFE_CPU_ISA
-// (generic | avx2 | avx512) so that tests can run every variant.
 const Correlation1dKernelSet& select_kernels() {
-  int cap = 2;
-  if (const char* env = std::getenv("MSFNET_CAFFE_CPU_ISA")) {
-    if (std::strcmp(env, "generic") == 0) {
-      cap = 0;
-    } else if (std::strcmp(env, "avx2") == 0) {
-      cap = 1;
-    } else if (std::strcmp(env, "avx512") == 0 || env[0] == '\0') {
-      cap = 2;
-    } else {
-      TORCH_CHECK_VALUE(false, kOp, ": MSFNET_CAFFE_CPU_ISA must be one of generic, avx2, avx512; got '",
-                        env, "'");
-    }
-  }
+  switch (selected_cpu_isa(kOp)) {
 #if defined(MSFNET_CAFFE_HAVE_X86_KERNELS)
-  if (cap >= 2 && __builtin_cpu_supports("avx512f") &&
-      __builtin_cpu_supports("avx512dq") && __builtin_cpu_supports("avx512vl")) {
-    return correlation1d_kernels_avx512();
-  }
-  if (cap >= 1 && __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) {
-    return correlation1d_kernels_avx2();
-  }
-#else
-  (void)cap;
+    case CpuIsa::kAvx512:
+      return correlation1d_kernels_avx512();
+    case CpuIsa::kAvx2:
+      return correlation1d_kernels_avx2();
 #endif
-  return correlation1d_kernels_generic();
+    default:
+      return correlation1d_kernels_generic();
+  }
 }
 
 Strides4 strides_of(const at::Tensor& t) {
@@ -121,7 +102,7 @@ at::Tensor forward_unchecked(const Correlation1dGeometry& g, const at::Tensor& f
 
 }  // namespace
 
-std::string correlation1d_cpu_isa() { return select_kernels().isa_name; }
+std::string cpu_isa() { return cpu_isa_name(selected_cpu_isa("cpu_isa")); }
 
 at::Tensor correlation1d_cpu(const at::Tensor& f1, const at::Tensor& f2,
                              int64_t kernel_size, int64_t max_displacement,

@@ -5,6 +5,7 @@
 #pragma once
 
 #include "correlation1d_geometry.h"
+#include "cpu_isa.h"
 
 namespace msfnet_caffe {
 
@@ -24,15 +25,13 @@ struct Correlation1dRowKernels {
 };
 
 struct Correlation1dKernelSet {
-  const char* isa_name;
   Correlation1dRowKernels<float> f32;
   Correlation1dRowKernels<double> f64;
 };
 
 // One per instruction set; the AVX ones exist only on x86-64 GCC/Clang builds.
 const Correlation1dKernelSet& correlation1d_kernels_generic();
-#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
-#define MSFNET_CAFFE_HAVE_X86_KERNELS 1
+#if defined(MSFNET_CAFFE_HAVE_X86_KERNELS)
 const Correlation1dKernelSet& correlation1d_kernels_avx2();
 const Correlation1dKernelSet& correlation1d_kernels_avx512();
 #endif

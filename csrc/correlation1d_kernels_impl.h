@@ -1,12 +1,6 @@
 // Correlation1D row kernels, written once with GCC/Clang vector extensions
-// and compiled once per instruction set. The including file defines
-//   MSFNET_CAFFE_ISA_NAMESPACE  namespace of this copy (isa_generic, ...)
-//   MSFNET_CAFFE_ISA_NAME       its name as a string
-//   MSFNET_CAFFE_VECTOR_BYTES   vector register width in bytes
-// and may wrap the include in a target pragma. Everything here has internal
-// linkage or lives in the ISA namespace and uses no std:: templates, so no
-// inline function compiled for a wider ISA can be picked by the linker for
-// code that runs on a narrower one.
+// and compiled once per instruction set by cpu_kernels_<isa>.cpp, after
+// kernel_support_impl.h (see there for the rules this code follows).
 //
 // Method. A row of f1 and of f2 is copied into a zero-filled buffer in
 // padded coordinates with a margin on both sides, so every displacement reads
@@ -21,76 +15,18 @@
 //   grad_f2p[ch, x2] = sum_c G_c[x2 - d_c] * f1p[ch, x2 - d_c]
 // and is parallel over input rows, so no two threads write the same row.
 
-#ifndef MSFNET_CAFFE_ISA_NAMESPACE
-#error "define MSFNET_CAFFE_ISA_NAMESPACE before including this file"
+#ifndef MSFNET_CAFFE_KERNEL_SUPPORT_IMPL
+#error "include kernel_support_impl.h first"
 #endif
 
 namespace msfnet_caffe {
 namespace MSFNET_CAFFE_ISA_NAMESPACE {
 namespace {
 
-constexpr int kVectorBytes = MSFNET_CAFFE_VECTOR_BYTES;
 // Register tile sizes: displacements per forward tile, channels per backward
 // tile. Eight accumulators plus the shared operand fit every ISA's register
 // file (16 registers for AVX2, 32 for AVX-512).
 constexpr int kTile = 8;
-
-template <typename T>
-struct VectorOf;
-template <>
-struct VectorOf<float> {
-  typedef float type __attribute__((vector_size(kVectorBytes)));
-};
-template <>
-struct VectorOf<double> {
-  typedef double type __attribute__((vector_size(kVectorBytes)));
-};
-
-template <typename V, typename T>
-inline V load(const T* p) {
-  V v;
-  __builtin_memcpy(&v, p, sizeof(V));
-  return v;
-}
-
-template <typename V, typename T>
-inline void store(T* p, V v) {
-  __builtin_memcpy(p, &v, sizeof(V));
-}
-
-template <typename V>
-inline V vector_abs(V v) {
-  return v < 0 ? -v : v;
-}
-
-// sign(v) in {-1, 0, 1}; the derivative of |v| that Caffe's SUBTRACT uses.
-template <typename V>
-inline V vector_sign(V v) {
-  const V zero = {};
-  return v > 0 ? zero + 1 : (v < 0 ? zero - 1 : zero);
-}
-
-template <typename T>
-inline T scalar_abs(T v) {
-  return v < 0 ? -v : v;
-}
-
-inline int64_t min_i64(int64_t a, int64_t b) { return a < b ? a : b; }
-inline int64_t max_i64(int64_t a, int64_t b) { return a > b ? a : b; }
-// Floor and ceiling of a / b for b > 0 and any sign of a.
-inline int64_t floor_div(int64_t a, int64_t b) { return a >= 0 ? a / b : -((-a + b - 1) / b); }
-inline int64_t ceil_div(int64_t a, int64_t b) { return -floor_div(-a, b); }
-inline int64_t round_up(int64_t v, int64_t m) { return (v + m - 1) / m * m; }
-
-// Zero-initialised scratch memory, owned by one kernel call.
-template <typename T>
-struct Scratch {
-  explicit Scratch(int64_t size) : data(new T[size > 0 ? size : 1]()) {}
-  ~Scratch() { delete[] data; }
-  Scratch(const Scratch&) = delete;
-  Scratch& operator=(const Scratch&) = delete;
-  T* data;
-};
 
 // Placement of padded rows in the scratch buffers (all in elements).
 template <typename T>
@@ -239,11 +175,7 @@ void forward_rows(const Correlation1dGeometry& g, const T* f1, Strides4 f1s,
         if (g.kernel_size == 1 && g.stride_1 == 1) {
           // The common case (DispNetC, MSFNet): the product row is the output
           // row; one vectorisable pass scales it.
-          if (g.do_abs) {
-            for (int64_t x = 0; x < g.out_width; ++x) o[x] = scalar_abs(p[x] * scale);
-          } else {
-            for (int64_t x = 0; x < g.out_width; ++x) o[x] = p[x] * scale;
-          }
+          write_scaled_row(o, p, g.out_width, scale, g.do_abs);
           continue;
         }
         for (int64_t x = 0; x < g.out_width; ++x) {
@@ -263,6 +195,7 @@ void forward_rows(const Correlation1dGeometry& g, const T* f1, Strides4 f1s,
       }
     }
   }
+  streaming_fence();
 }
 
 // grad_f1p over the span for channels [ch0, ch0 + TileSize).
@@ -448,21 +381,19 @@ void backward_rows(const Correlation1dGeometry& g, const T* grad, Strides4 gs,
     }
     // Drop the padding: only real pixels have a gradient.
     for (int64_t ch = 0; ch < g.channels; ++ch) {
-      __builtin_memcpy(out1 + ch * plane,
-                       grad_f1_rows.data + ch * ld + layout.left + g.pad,
-                       sizeof(T) * g.width);
-      __builtin_memcpy(out2 + ch * plane,
-                       grad_f2_rows.data + ch * ld + layout.left + g.pad,
-                       sizeof(T) * g.width);
+      write_scaled_row(out1 + ch * plane, grad_f1_rows.data + ch * ld + layout.left + g.pad,
+                       g.width, T(1), false);
+      write_scaled_row(out2 + ch * plane, grad_f2_rows.data + ch * ld + layout.left + g.pad,
+                       g.width, T(1), false);
     }
   }
+  streaming_fence();
 }
 
 }  // namespace
 
-const Correlation1dKernelSet& kernel_set() {
+const Correlation1dKernelSet& correlation1d_kernel_set() {
   static const Correlation1dKernelSet set = {
-      MSFNET_CAFFE_ISA_NAME,
       {&forward_rows<float>, &backward_rows<float>},
       {&forward_rows<double>, &backward_rows<double>},
   };

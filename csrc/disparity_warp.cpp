@@ -12,10 +12,11 @@
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 
-#include <cmath>
-#include <vector>
+#include <limits>
 
 #include "checks.h"
+#include "cpu_isa.h"
+#include "disparity_warp_kernels.h"
 
 namespace msfnet_caffe {
 namespace {
@@ -35,145 +36,99 @@ void check_warp_inputs(const at::Tensor& feature, const at::Tensor& disparity) {
                     ", 1, ", feature.size(2), ", ", feature.size(3),
                     "] to match feature of shape ", feature.sizes(), ", got ",
                     disparity.sizes());
+  TORCH_CHECK_VALUE(feature.size(3) < std::numeric_limits<int32_t>::max(), kOp,
+                    ": feature width must be below 2^31 - 1, got shape ", feature.sizes());
 }
 
-// Sampling positions of one row, shared by every channel: the two columns
-// and their weights 1 - a and a; invalid positions keep weight 0.
+const DisparityWarpKernelSet& select_kernels() {
+  switch (selected_cpu_isa(kOp)) {
+#if defined(MSFNET_CAFFE_HAVE_X86_KERNELS)
+    case CpuIsa::kAvx512:
+      return disparity_warp_kernels_avx512();
+    case CpuIsa::kAvx2:
+      return disparity_warp_kernels_avx2();
+#endif
+    default:
+      return disparity_warp_kernels_generic();
+  }
+}
+
 template <typename T>
-struct RowSamples {
-  explicit RowSamples(int64_t width)
-      : left(width), right(width), weight_left(width), weight_right(width), valid(width) {}
-  void compute(const T* disparity, int64_t stride, int64_t width) {
-    for (int64_t x = 0; x < width; ++x) {
-      const T x2 = static_cast<T>(x) - disparity[x * stride];
-      // Written so that NaN disparities are invalid.
-      const bool inside = x2 >= T(0) && x2 < static_cast<T>(width);
-      valid[x] = inside;
-      if (inside) {
-        const int64_t l = static_cast<int64_t>(std::floor(x2));
-        const T a = x2 - static_cast<T>(l);
-        left[x] = l;
-        right[x] = l + 1 < width ? l + 1 : width - 1;
-        weight_left[x] = T(1) - a;
-        weight_right[x] = a;
-      } else {
-        left[x] = right[x] = 0;
-        weight_left[x] = weight_right[x] = T(0);
-      }
-    }
-  }
-  std::vector<int64_t> left, right;
-  std::vector<T> weight_left, weight_right;
-  std::vector<unsigned char> valid;
-};
-
-// out_row[x] = valid ? (1 - a) F[L] + a F[R] : 0 for one channel; the
-// column stride is a template parameter so contiguous rows index directly.
-template <typename T, typename Stride>
-inline void warp_row(const RowSamples<T>& s, const T* f_row, Stride fw, int64_t width, T* o_row) {
-  for (int64_t x = 0; x < width; ++x) {
-    const T sampled = s.weight_left[x] * f_row[s.left[x] * fw] + s.weight_right[x] * f_row[s.right[x] * fw];
-    o_row[x] = s.valid[x] ? sampled : T(0);
-  }
+const DisparityWarpRowKernels<T>& kernels_for(const DisparityWarpKernelSet& set);
+template <>
+const DisparityWarpRowKernels<float>& kernels_for<float>(const DisparityWarpKernelSet& set) {
+  return set.f32;
+}
+template <>
+const DisparityWarpRowKernels<double>& kernels_for<double>(const DisparityWarpKernelSet& set) {
+  return set.f64;
 }
 
-struct UnitStride {
-  operator int64_t() const { return 1; }
-};
+Strides4 strides_of(const at::Tensor& t) {
+  return {t.stride(0), t.stride(1), t.stride(2), t.stride(3)};
+}
+
+// The kernels index rows directly: give them unit stride along x.
+at::Tensor unit_x_stride(const at::Tensor& t) {
+  return t.stride(3) == 1 ? t : t.contiguous();
+}
 
 }  // namespace
 
-std::tuple<at::Tensor, at::Tensor> disparity_warp_cpu(const at::Tensor& feature,
+std::tuple<at::Tensor, at::Tensor> disparity_warp_cpu(const at::Tensor& feature_in,
                                                       const at::Tensor& disparity) {
-  check_warp_inputs(feature, disparity);
-  const int64_t N = feature.size(0), C = feature.size(1), H = feature.size(2),
-                W = feature.size(3);
+  check_warp_inputs(feature_in, disparity);
+  const at::Tensor feature = unit_x_stride(feature_in);
+  const DisparityWarpGeometry g{feature.size(0), feature.size(1), feature.size(2),
+                                feature.size(3)};
   const auto contiguous = feature.options().memory_format(at::MemoryFormat::Contiguous);
-  at::Tensor out = at::empty({N, C, H, W}, contiguous);
-  at::Tensor valid = at::empty({N, 1, H, W}, contiguous);
-  if (N * H * W == 0) return {out, valid};
+  at::Tensor out = at::empty({g.batch, g.channels, g.height, g.width}, contiguous);
+  at::Tensor valid = at::empty({g.batch, 1, g.height, g.width}, contiguous);
+  if (out.numel() == 0 && valid.numel() == 0) return {out, valid};
+  const DisparityWarpKernelSet& set = select_kernels();
   AT_DISPATCH_FLOATING_TYPES(feature.scalar_type(), "disparity_warp_cpu", [&] {
+    const auto& kernels = kernels_for<scalar_t>(set);
     const scalar_t* f = feature.const_data_ptr<scalar_t>();
     const scalar_t* d = disparity.const_data_ptr<scalar_t>();
     scalar_t* o = out.mutable_data_ptr<scalar_t>();
     scalar_t* v = valid.mutable_data_ptr<scalar_t>();
-    const int64_t fn = feature.stride(0), fc = feature.stride(1), fh = feature.stride(2),
-                  fw = feature.stride(3);
-    const int64_t dn = disparity.stride(0), dh = disparity.stride(2), dw = disparity.stride(3);
-    at::parallel_for(0, N * H, 1, [&](int64_t begin, int64_t end) {
-      RowSamples<scalar_t> s(W);
-      for (int64_t row = begin; row < end; ++row) {
-        const int64_t n = row / H, y = row % H;
-        s.compute(d + n * dn + y * dh, dw, W);
-        scalar_t* v_row = v + (n * H + y) * W;
-        for (int64_t x = 0; x < W; ++x) v_row[x] = s.valid[x] ? scalar_t(1) : scalar_t(0);
-        for (int64_t c = 0; c < C; ++c) {
-          const scalar_t* f_row = f + n * fn + c * fc + y * fh;
-          scalar_t* o_row = o + ((n * C + c) * H + y) * W;
-          if (fw == 1) {
-            warp_row(s, f_row, UnitStride{}, W, o_row);
-          } else {
-            warp_row(s, f_row, fw, W, o_row);
-          }
-        }
-      }
+    const Strides4 fs = strides_of(feature), ds = strides_of(disparity);
+    at::parallel_for(0, g.batch * g.height, 1, [&](int64_t begin, int64_t end) {
+      kernels.forward(g, f, fs, d, ds, o, v, begin, end);
     });
   });
   return {out, valid};
 }
 
 std::tuple<at::Tensor, at::Tensor> disparity_warp_backward_cpu(
-    const at::Tensor& grad_output, const at::Tensor& feature, const at::Tensor& disparity) {
-  check_warp_inputs(feature, disparity);
-  check_nchw(kOp, "grad_output", grad_output);
-  check_same_kind(kOp, "feature", feature, "grad_output", grad_output);
-  TORCH_CHECK_VALUE(grad_output.sizes() == feature.sizes(), kOp,
-                    ": grad_output must have feature's shape ", feature.sizes(), ", got ",
-                    grad_output.sizes());
-  const int64_t N = feature.size(0), C = feature.size(1), H = feature.size(2),
-                W = feature.size(3);
+    const at::Tensor& grad_output_in, const at::Tensor& feature_in,
+    const at::Tensor& disparity) {
+  check_warp_inputs(feature_in, disparity);
+  check_nchw(kOp, "grad_output", grad_output_in);
+  check_same_kind(kOp, "feature", feature_in, "grad_output", grad_output_in);
+  TORCH_CHECK_VALUE(grad_output_in.sizes() == feature_in.sizes(), kOp,
+                    ": grad_output must have feature's shape ", feature_in.sizes(), ", got ",
+                    grad_output_in.sizes());
+  const at::Tensor feature = unit_x_stride(feature_in);
+  const at::Tensor grad_output = unit_x_stride(grad_output_in);
+  const DisparityWarpGeometry g{feature.size(0), feature.size(1), feature.size(2),
+                                feature.size(3)};
   const auto contiguous = feature.options().memory_format(at::MemoryFormat::Contiguous);
-  at::Tensor grad_feature = at::empty({N, C, H, W}, contiguous);
-  at::Tensor grad_disparity = at::empty({N, 1, H, W}, contiguous);
-  if (N * H * W == 0) return {grad_feature, grad_disparity};
+  at::Tensor grad_feature = at::empty({g.batch, g.channels, g.height, g.width}, contiguous);
+  at::Tensor grad_disparity = at::empty({g.batch, 1, g.height, g.width}, contiguous);
+  if (grad_disparity.numel() == 0) return {grad_feature, grad_disparity};
+  const DisparityWarpKernelSet& set = select_kernels();
   AT_DISPATCH_FLOATING_TYPES(feature.scalar_type(), "disparity_warp_backward_cpu", [&] {
-    const scalar_t* g = grad_output.const_data_ptr<scalar_t>();
+    const auto& kernels = kernels_for<scalar_t>(set);
+    const scalar_t* go = grad_output.const_data_ptr<scalar_t>();
     const scalar_t* f = feature.const_data_ptr<scalar_t>();
     const scalar_t* d = disparity.const_data_ptr<scalar_t>();
     scalar_t* gf = grad_feature.mutable_data_ptr<scalar_t>();
     scalar_t* gd = grad_disparity.mutable_data_ptr<scalar_t>();
-    const int64_t gn = grad_output.stride(0), gc = grad_output.stride(1),
-                  gh = grad_output.stride(2), gw = grad_output.stride(3);
-    const int64_t fn = feature.stride(0), fc = feature.stride(1), fh = feature.stride(2),
-                  fw = feature.stride(3);
-    const int64_t dn = disparity.stride(0), dh = disparity.stride(2), dw = disparity.stride(3);
-    at::parallel_for(0, N * H, 1, [&](int64_t begin, int64_t end) {
-      RowSamples<scalar_t> s(W);
-      // The right-hand contributions go to a separate row: with a smooth
-      // disparity R of x is L of x + 1, and adding both into one row would
-      // chain every update through the previous store.
-      std::vector<scalar_t> right_part(W);
-      for (int64_t row = begin; row < end; ++row) {
-        const int64_t n = row / H, y = row % H;
-        s.compute(d + n * dn + y * dh, dw, W);
-        scalar_t* gd_row = gd + (n * H + y) * W;
-        for (int64_t x = 0; x < W; ++x) gd_row[x] = scalar_t(0);
-        for (int64_t c = 0; c < C; ++c) {
-          const scalar_t* g_row = g + n * gn + c * gc + y * gh;
-          const scalar_t* f_row = f + n * fn + c * fc + y * fh;
-          scalar_t* gf_row = gf + ((n * C + c) * H + y) * W;
-          for (int64_t x = 0; x < W; ++x) gf_row[x] = right_part[x] = scalar_t(0);
-          for (int64_t x = 0; x < W; ++x) {
-            if (!s.valid[x]) continue;
-            const scalar_t go = g_row[x * gw];
-            const int64_t l = s.left[x], r = s.right[x];
-            gf_row[l] += s.weight_left[x] * go;
-            right_part[r] += s.weight_right[x] * go;
-            gd_row[x] -= go * (f_row[r * fw] - f_row[l * fw]);
-          }
-          for (int64_t x = 0; x < W; ++x) gf_row[x] += right_part[x];
-        }
-      }
+    const Strides4 gs = strides_of(grad_output), fs = strides_of(feature),
+                   ds = strides_of(disparity);
+    at::parallel_for(0, g.batch * g.height, 1, [&](int64_t begin, int64_t end) {
+      kernels.backward(g, go, gs, f, fs, d, ds, gf, gd, begin, end);
     });
   });
   return {grad_feature, grad_disparity};

@@ -28,9 +28,9 @@ std::tuple<at::Tensor, at::Tensor> correlation1d_backward_cpu(
     int64_t stride_1, int64_t stride_2, int64_t single_direction,
     int64_t correlation_type, bool do_abs);
 
-// Name of the instruction set whose Correlation1D kernels run on this CPU
-// ("avx512", "avx2" or "generic"); MSFNET_CAFFE_CPU_ISA may lower it.
-std::string correlation1d_cpu_isa();
+// Name of the instruction set whose kernels run on this CPU ("avx512",
+// "avx2" or "generic"); MSFNET_CAFFE_CPU_ISA may lower it.
+std::string cpu_isa();
 
 // Disparity warp: out[n, c, y, x] = feature[n, c, y, x - d[n, 0, y, x]],
 // linear along x; positions with x - d outside [0, W) are 0. feature:

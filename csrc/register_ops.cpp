@@ -19,7 +19,7 @@ TORCH_LIBRARY(msfnet_caffe, m) {
   m.def(
       "disparity_warp_backward(Tensor grad_output, Tensor feature, Tensor disparity) "
       "-> (Tensor, Tensor)");
-  m.def("correlation1d_cpu_isa() -> str", &msfnet_caffe::correlation1d_cpu_isa);
+  m.def("cpu_isa() -> str", &msfnet_caffe::cpu_isa);
 }
 
 TORCH_LIBRARY_IMPL(msfnet_caffe, CPU, m) {

@@ -69,7 +69,7 @@ void check_grid(at::ScalarType dtype, uint64_t seed) {
       for (const std::string& isa : isas) {
         IsaScope scope(isa);
         Context ctx2("isa " + isa);
-        EXPECT_EQ(msfnet_caffe::correlation1d_cpu_isa(), isa);
+        EXPECT_EQ(msfnet_caffe::cpu_isa(), isa);
         const at::Tensor out = run_forward(f1, f2, c);
         EXPECT_EQ(out.scalar_type(), dtype);
         EXPECT_TRUE(out.is_contiguous());

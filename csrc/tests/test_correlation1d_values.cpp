@@ -47,13 +47,13 @@ double tol_for(at::ScalarType dtype) { return dtype == at::kFloat ? 1e-6 : 1e-14
 TEST(isa_selection_follows_environment) {
   for (const std::string& isa : all_isas()) {
     IsaScope scope(isa);
-    const std::string got = msfnet_caffe::correlation1d_cpu_isa();
+    const std::string got = msfnet_caffe::cpu_isa();
     EXPECT_EQ(got, expected_isa(isa));
     if (cpu_supports_isa(isa)) EXPECT_EQ(got, isa);
   }
   {
     IsaScope scope("");  // unset: the best the CPU has
-    EXPECT_EQ(msfnet_caffe::correlation1d_cpu_isa(), expected_isa("avx512"));
+    EXPECT_EQ(msfnet_caffe::cpu_isa(), expected_isa("avx512"));
   }
   std::fprintf(stderr, "  CPU kernel sets available here:");
   for (const std::string& isa : available_isas()) std::fprintf(stderr, " %s", isa.c_str());
@@ -62,7 +62,7 @@ TEST(isa_selection_follows_environment) {
 
 TEST(isa_environment_rejects_unknown_value) {
   IsaScope scope("sse9");
-  EXPECT_THROWS(msfnet_caffe::correlation1d_cpu_isa(), c10::ValueError,
+  EXPECT_THROWS(msfnet_caffe::cpu_isa(), c10::ValueError,
                 "MSFNET_CAFFE_CPU_ISA", "sse9");
 }
 

@@ -21,10 +21,10 @@ _disparity_warp_module.register()
 
 
 def cpu_isa() -> str:
-    """Instruction set of the Correlation1D CPU kernels in use: avx512, avx2 or generic."""
+    """Instruction set of the CPU kernels in use: avx512, avx2 or generic."""
     import torch
 
-    return torch.ops.msfnet_caffe.correlation1d_cpu_isa()
+    return torch.ops.msfnet_caffe.cpu_isa()
 
 
 __all__ = [
