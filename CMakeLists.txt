@@ -78,6 +78,15 @@ target_link_libraries(msfnet_caffe_ops PUBLIC ${TORCH_LIBRARIES})
 # repeated per target so that a user-edited CMAKE_CXX_FLAGS_RELEASE cannot
 # lower the kernels' optimisation level.
 target_compile_options(msfnet_caffe_ops PRIVATE -Wall $<$<CONFIG:Release>:-O3>)
+# With torch's OpenMP backend at::parallel_for expands to an OpenMP pragma in
+# our own sources: without OpenMP the kernels would run on one thread. The
+# libgomp.so.1 linked here resolves, at run time, to the copy torch loads.
+find_package(OpenMP)
+if(OpenMP_CXX_FOUND)
+  target_link_libraries(msfnet_caffe_ops PRIVATE OpenMP::OpenMP_CXX)
+else()
+  message(WARNING "msfnet_caffe_ops: OpenMP not found; the kernels will run on one thread")
+endif()
 # RPATH: exactly torch's lib directory, in the build tree too
 # (BUILD_WITH_INSTALL_RPATH). CMake's automatic build rpath would also pick up
 # the bogus MKL link directories of Caffe2's caffe2::mkl target
@@ -115,7 +124,7 @@ if(MSFNET_CAFFE_BUILD_TESTS)
       BUILD_WITH_INSTALL_RPATH ON
       INSTALL_RPATH "$<TARGET_FILE_DIR:msfnet_caffe_ops>;${MSFNET_CAFFE_TORCH_LIB_DIR}")
     add_test(NAME ${_test} COMMAND ${_test})
-    # The tests choose the Correlation1D ISA (setenv/unsetenv of
+    # The tests choose the kernels' ISA (setenv/unsetenv of
     # MSFNET_CAFFE_CPU_ISA) and the thread count (at::set_num_threads)
     # themselves.
     set_tests_properties(${_test} PROPERTIES TIMEOUT 120)

@@ -12,7 +12,7 @@ ISA_ENV = "MSFNET_CAFFE_CPU_ISA"
 
 
 def supported_isas() -> list[str]:
-    """The Correlation1D kernel variants this CPU can run (generic always)."""
+    """The kernel variants (instruction sets) this CPU can run; generic always."""
     previous = os.environ.get(ISA_ENV)
     found = []
     try:

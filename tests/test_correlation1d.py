@@ -9,11 +9,11 @@ import re
 
 import pytest
 import torch
+from torch.autograd.gradcheck import GradcheckError
 
 import msfnet_caffe.ops as ops
 from msfnet_caffe.ops import Correlation1dGeometry, CorrelationType
 from msfnet_caffe.testing import GradientChecker
-from torch.autograd.gradcheck import GradcheckError
 
 OP = torch.ops.msfnet_caffe.correlation1d
 BACKWARD_OP = torch.ops.msfnet_caffe.correlation1d_backward

@@ -58,7 +58,7 @@ def test_gradient_formula_by_hand():
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("shape", [(1, 1, 1, 5), (2, 3, 5, 17), (3, 8, 4, 33)])
-def test_forward_backward_match_reference(shape, dtype, generator):
+def test_forward_backward_match_reference(shape, dtype, isa, generator):
     n, c, h, w = shape
     f = torch.randn(shape, dtype=dtype, generator=generator)
     d = torch.rand((n, 1, h, w), dtype=dtype, generator=generator) * (w + 4) - 2  # some invalid on both sides
