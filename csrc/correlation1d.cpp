@@ -8,6 +8,7 @@
 #include "checks.h"
 #include "correlation1d_kernels.h"
 #include "cpu_isa.h"
+#include "kernel_dispatch.h"
 
 namespace msfnet_caffe {
 namespace {
@@ -25,10 +26,6 @@ const Correlation1dKernelSet& select_kernels() {
     default:
       return correlation1d_kernels_generic();
   }
-}
-
-Strides4 strides_of(const at::Tensor& t) {
-  return {t.stride(0), t.stride(1), t.stride(2), t.stride(3)};
 }
 
 Correlation1dGeometry checked_geometry(const at::Tensor& f1, const at::Tensor& f2,
@@ -68,17 +65,6 @@ Correlation1dGeometry checked_geometry(const at::Tensor& f1, const at::Tensor& f
                     " has height ", g.height, ", which must exceed kernel_size - 1 = ",
                     kernel_size - 1);
   return g;
-}
-
-template <typename T>
-const Correlation1dRowKernels<T>& kernels_for(const Correlation1dKernelSet& set);
-template <>
-const Correlation1dRowKernels<float>& kernels_for<float>(const Correlation1dKernelSet& set) {
-  return set.f32;
-}
-template <>
-const Correlation1dRowKernels<double>& kernels_for<double>(const Correlation1dKernelSet& set) {
-  return set.f64;
 }
 
 at::Tensor forward_unchecked(const Correlation1dGeometry& g, const at::Tensor& f1,

@@ -1,33 +1,13 @@
-// The row kernels of both operators compiled for AVX2 + FMA (32-byte
-// vectors). Only called after a run-time check that the CPU has both
-// (cpu_isa.cpp).
-#include "correlation1d_kernels.h"
-#include "disparity_warp_kernels.h"
-
-#include <cstdint>
-#if defined(__x86_64__)
-#include <immintrin.h>  // before the target pragma: only the streaming stores
-#endif
+// The row kernels compiled for AVX2 + FMA (32-byte vectors).
+// tune=icelake-server lets GCC's cost model use gathers (the warp's loops).
+// Built on x86-64 GCC/Clang only.
+#include "cpu_isa.h"
 
 #if defined(MSFNET_CAFFE_HAVE_X86_KERNELS)
-#if defined(__clang__)
-#pragma clang attribute push(__attribute__((target("avx2,fma,tune=icelake-server"))), apply_to = function)
-#else
-#pragma GCC push_options
-#pragma GCC target("avx2,fma,tune=icelake-server")
-#endif
-
 #define MSFNET_CAFFE_ISA_NAMESPACE isa_avx2
 #define MSFNET_CAFFE_VECTOR_BYTES 32
-#include "kernel_support_impl.h"
-#include "correlation1d_kernels_impl.h"
-#include "disparity_warp_kernels_impl.h"
-
-#if defined(__clang__)
-#pragma clang attribute pop
-#else
-#pragma GCC pop_options
-#endif
+#define MSFNET_CAFFE_ISA_TARGET "avx2,fma,tune=icelake-server"
+#include "cpu_kernels_isa.inc"
 
 namespace msfnet_caffe {
 const Correlation1dKernelSet& correlation1d_kernels_avx2() {

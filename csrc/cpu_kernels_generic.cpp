@@ -1,18 +1,8 @@
-// The row kernels of both operators for the baseline instruction set of the
-// build (SSE2 on x86-64, NEON on AArch64): 16-byte vectors.
-#include "correlation1d_kernels.h"
-#include "disparity_warp_kernels.h"
-
-#include <cstdint>
-#if defined(__x86_64__)
-#include <immintrin.h>  // before the target pragma: only the streaming stores
-#endif
-
+// The row kernels for the baseline instruction set of the build (SSE2 on
+// x86-64, NEON on AArch64): 16-byte vectors.
 #define MSFNET_CAFFE_ISA_NAMESPACE isa_generic
 #define MSFNET_CAFFE_VECTOR_BYTES 16
-#include "kernel_support_impl.h"
-#include "correlation1d_kernels_impl.h"
-#include "disparity_warp_kernels_impl.h"
+#include "cpu_kernels_isa.inc"
 
 namespace msfnet_caffe {
 const Correlation1dKernelSet& correlation1d_kernels_generic() {

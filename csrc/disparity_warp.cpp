@@ -16,6 +16,7 @@
 
 #include "checks.h"
 #include "cpu_isa.h"
+#include "kernel_dispatch.h"
 #include "disparity_warp_kernels.h"
 
 namespace msfnet_caffe {
@@ -51,21 +52,6 @@ const DisparityWarpKernelSet& select_kernels() {
     default:
       return disparity_warp_kernels_generic();
   }
-}
-
-template <typename T>
-const DisparityWarpRowKernels<T>& kernels_for(const DisparityWarpKernelSet& set);
-template <>
-const DisparityWarpRowKernels<float>& kernels_for<float>(const DisparityWarpKernelSet& set) {
-  return set.f32;
-}
-template <>
-const DisparityWarpRowKernels<double>& kernels_for<double>(const DisparityWarpKernelSet& set) {
-  return set.f64;
-}
-
-Strides4 strides_of(const at::Tensor& t) {
-  return {t.stride(0), t.stride(1), t.stride(2), t.stride(3)};
 }
 
 // The kernels index rows directly: give them unit stride along x.

@@ -11,16 +11,7 @@ std::vector<CorrConfig> configs() {
   std::vector<CorrConfig> out;
   auto add = [&](int64_t k, int64_t D, int64_t pad, int64_t s1, int64_t s2, int64_t sd,
                  int64_t type, bool abs) {
-    CorrConfig c;
-    c.kernel_size = k;
-    c.max_displacement = D;
-    c.pad = pad;
-    c.stride_1 = s1;
-    c.stride_2 = s2;
-    c.single_direction = sd;
-    c.correlation_type = type;
-    c.do_abs = abs;
-    out.push_back(c);
+    out.push_back(CorrConfig{k, D, pad, s1, s2, sd, type, abs});
   };
   add(1, 4, 4, 1, 1, 0, 0, false);  // the k = 1, s1 = 1 fast path
   add(3, 4, 2, 2, 2, 0, 1, true);   // box sum, strides, SUBTRACT, abs

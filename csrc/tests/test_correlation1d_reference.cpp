@@ -30,16 +30,7 @@ std::vector<CorrConfig> grid(const Shape& s) {
         for (int64_t sd : {-1, 0, 1})
           for (int64_t type : {0, 1})
             for (bool abs : {false, true}) {
-              CorrConfig c;
-              c.kernel_size = k;
-              c.max_displacement = s.D;
-              c.pad = s.pad;
-              c.stride_1 = s1;
-              c.stride_2 = s2;
-              c.single_direction = sd;
-              c.correlation_type = type;
-              c.do_abs = abs;
-              out.push_back(c);
+              out.push_back(CorrConfig{k, s.D, s.pad, s1, s2, sd, type, abs});
             }
   return out;
 }
@@ -113,15 +104,7 @@ TEST(reference_extra_configurations) {
   };
   at::manual_seed(42);
   for (const Extra& e : extras) {
-    CorrConfig c;
-    c.kernel_size = e.k;
-    c.max_displacement = e.s.D;
-    c.pad = e.s.pad;
-    c.stride_1 = e.s1;
-    c.stride_2 = e.s2;
-    c.single_direction = e.sd;
-    c.correlation_type = e.type;
-    c.do_abs = e.abs;
+    const CorrConfig c{e.k, e.s.D, e.s.pad, e.s1, e.s2, e.sd, e.type, e.abs};
     for (at::ScalarType dtype : {at::kFloat, at::kDouble}) {
       Context ctx(std::string(dtype_name(dtype)) + " " + shape_str(e.s) + " " + c.str());
       const auto opts = at::TensorOptions().dtype(dtype);

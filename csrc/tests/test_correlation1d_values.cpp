@@ -12,19 +12,6 @@ at::Tensor row(std::vector<double> v, at::ScalarType dtype) {
   return literal(std::move(v), {1, 1, 1, w}, dtype);
 }
 
-CorrConfig config(int64_t k, int64_t D, int64_t pad, int64_t s1, int64_t s2, int64_t sd,
-                  int64_t type, bool do_abs) {
-  CorrConfig c;
-  c.kernel_size = k;
-  c.max_displacement = D;
-  c.pad = pad;
-  c.stride_1 = s1;
-  c.stride_2 = s2;
-  c.single_direction = sd;
-  c.correlation_type = type;
-  c.do_abs = do_abs;
-  return c;
-}
 
 // Runs `body(dtype)` for float32 and float64 under every instruction set.
 template <typename Body>
@@ -71,7 +58,7 @@ TEST(isa_environment_rejects_unknown_value) {
 TEST(multiply_k1_two_directions) {
   for_each_isa_and_dtype([](at::ScalarType dtype) {
     const at::Tensor f1 = row({1, 2, 3}, dtype), f2 = row({4, 5, 6}, dtype);
-    const at::Tensor out = run_forward(f1, f2, config(1, 1, 1, 1, 1, 0, 0, false));
+    const at::Tensor out = run_forward(f1, f2, CorrConfig{1, 1, 1, 1, 1, 0, 0, false});
     EXPECT_EQ(out.scalar_type(), dtype);
     const at::Tensor expected = literal(
         {
@@ -84,7 +71,7 @@ TEST(multiply_k1_two_directions) {
 
     // grad_out = 1: grad_f1[x] = sum_d f2[x + d], grad_f2[x'] = sum_d f1[x' - d].
     const auto grads = run_backward(at::ones_like(out), f1, f2,
-                                    config(1, 1, 1, 1, 1, 0, 0, false));
+                                    CorrConfig{1, 1, 1, 1, 1, 0, 0, false});
     EXPECT_CLOSE(std::get<0>(grads), literal({9, 15, 11}, {1, 1, 1, 3}), tol_for(dtype),
                  "grad_f1");
     EXPECT_CLOSE(std::get<1>(grads), literal({3, 6, 5}, {1, 1, 1, 3}), tol_for(dtype),
@@ -97,7 +84,7 @@ TEST(multiply_k1_two_channels_normalised) {
   for_each_isa_and_dtype([](at::ScalarType dtype) {
     const at::Tensor f1 = literal({1, 2, 3, 1, 1, 1}, {1, 2, 1, 3}, dtype);
     const at::Tensor f2 = literal({4, 5, 6, 2, 2, 2}, {1, 2, 1, 3}, dtype);
-    const at::Tensor out = run_forward(f1, f2, config(1, 1, 1, 1, 1, 0, 0, false));
+    const at::Tensor out = run_forward(f1, f2, CorrConfig{1, 1, 1, 1, 1, 0, 0, false});
     const at::Tensor expected = literal(
         {
             0, 10 / 2.0, 17 / 2.0,       // d = -1
@@ -113,7 +100,7 @@ TEST(multiply_k1_two_channels_normalised) {
 TEST(subtract_k1_two_directions) {
   for_each_isa_and_dtype([](at::ScalarType dtype) {
     const at::Tensor f1 = row({1, 2, 3}, dtype), f2 = row({4, 5, 6}, dtype);
-    const at::Tensor out = run_forward(f1, f2, config(1, 1, 1, 1, 1, 0, 1, false));
+    const at::Tensor out = run_forward(f1, f2, CorrConfig{1, 1, 1, 1, 1, 0, 1, false});
     const at::Tensor expected = literal(
         {
             1, 2, 2,  // d = -1: |1 - 0|, |2 - 4|, |3 - 5|
@@ -126,7 +113,7 @@ TEST(subtract_k1_two_directions) {
     // grad_out = 1: d|a - b|/da = sign(a - b) = -1 wherever b is real
     // (f2 > f1 everywhere here), +1 where b is padding.
     const auto grads = run_backward(at::ones_like(out), f1, f2,
-                                    config(1, 1, 1, 1, 1, 0, 1, false));
+                                    CorrConfig{1, 1, 1, 1, 1, 0, 1, false});
     // grad_f1[x] = sum_d sign(f1[x] - f2p[x + d]):
     //   x=0: +1 (pad) -1 -1 = -1; x=1: -3; x=2: -1 -1 +1 (pad) = -1
     EXPECT_CLOSE(std::get<0>(grads), literal({-1, -3, -1}, {1, 1, 1, 3}), tol_for(dtype),
@@ -142,10 +129,10 @@ TEST(subtract_k1_two_directions) {
 TEST(single_direction_positive) {
   for_each_isa_and_dtype([](at::ScalarType dtype) {
     const at::Tensor f1 = row({1, 2, 3}, dtype), f2 = row({4, 5, 6}, dtype);
-    const at::Tensor mul = run_forward(f1, f2, config(1, 1, 1, 1, 1, 1, 0, false));
+    const at::Tensor mul = run_forward(f1, f2, CorrConfig{1, 1, 1, 1, 1, 1, 0, false});
     EXPECT_CLOSE(mul, literal({4, 10, 18, 5, 12, 0}, {1, 2, 1, 3}), tol_for(dtype),
                  "MULTIPLY");
-    const at::Tensor sub = run_forward(f1, f2, config(1, 1, 1, 1, 1, 1, 1, false));
+    const at::Tensor sub = run_forward(f1, f2, CorrConfig{1, 1, 1, 1, 1, 1, 1, false});
     EXPECT_CLOSE(sub, literal({3, 3, 3, 4, 4, 3}, {1, 2, 1, 3}), tol_for(dtype), "SUBTRACT");
   });
 }
@@ -157,7 +144,7 @@ TEST(single_direction_positive) {
 TEST(single_direction_negative) {
   for_each_isa_and_dtype([](at::ScalarType dtype) {
     const at::Tensor f1 = row({1, 2, 3}, dtype), f2 = row({4, 5, 6}, dtype);
-    const at::Tensor mul = run_forward(f1, f2, config(1, 1, 1, 1, 1, -1, 0, false));
+    const at::Tensor mul = run_forward(f1, f2, CorrConfig{1, 1, 1, 1, 1, -1, 0, false});
     EXPECT_CLOSE(mul,
                  literal(
                      {
@@ -166,7 +153,7 @@ TEST(single_direction_negative) {
                      },
                      {1, 2, 1, 3}),
                  tol_for(dtype), "MULTIPLY");
-    const at::Tensor sub = run_forward(f1, f2, config(1, 1, 1, 1, 1, -1, 1, false));
+    const at::Tensor sub = run_forward(f1, f2, CorrConfig{1, 1, 1, 1, 1, -1, 1, false});
     EXPECT_CLOSE(sub,
                  literal(
                      {
@@ -181,7 +168,7 @@ TEST(single_direction_negative) {
     //   grad_f2: f2[0] read by (d=-2, x=2: 3-4 < 0) and (d=-1, x=1: 2-4 < 0)
     //            -> +2; f2[1] read by (d=-1, x=2: 3-5 < 0) -> +1; f2[2]: 0.
     const auto grads = run_backward(at::ones_like(sub), f1, f2,
-                                    config(1, 1, 1, 1, 1, -1, 1, false));
+                                    CorrConfig{1, 1, 1, 1, 1, -1, 1, false});
     EXPECT_CLOSE(std::get<0>(grads), literal({1, 0, -2}, {1, 1, 1, 3}), tol_for(dtype),
                  "SUBTRACT grad_f1");
     EXPECT_CLOSE(std::get<1>(grads), literal({2, 1, 0}, {1, 1, 1, 3}), tol_for(dtype),
@@ -193,14 +180,14 @@ TEST(single_direction_negative) {
 TEST(do_abs_multiply) {
   for_each_isa_and_dtype([](at::ScalarType dtype) {
     const at::Tensor f1 = row({1, -2, 3}, dtype), f2 = row({4, 5, 6}, dtype);
-    const at::Tensor out = run_forward(f1, f2, config(1, 1, 1, 1, 1, 0, 0, true));
+    const at::Tensor out = run_forward(f1, f2, CorrConfig{1, 1, 1, 1, 1, 0, 0, true});
     EXPECT_CLOSE(out, literal({0, 8, 15, 4, 10, 18, 5, 12, 0}, {1, 3, 1, 3}), tol_for(dtype),
                  "forward");
     // grad_out = 1: grad_f1[x] = sum_d sign(raw) f2[x + d]
     //   raw: d=-1 [0, -8, 15], d=0 [4, -10, 18], d=+1 [5, -12, 0]
     //   x=0: 0*0 + 4 + 5 = 9; x=1: -4 - 5 - 6 = -15; x=2: 5 + 6 + 0 = 11
     const auto grads = run_backward(at::ones_like(out), f1, f2,
-                                    config(1, 1, 1, 1, 1, 0, 0, true));
+                                    CorrConfig{1, 1, 1, 1, 1, 0, 0, true});
     EXPECT_CLOSE(std::get<0>(grads), literal({9, -15, 11}, {1, 1, 1, 3}), tol_for(dtype),
                  "grad_f1");
   });
@@ -213,7 +200,7 @@ TEST(multiply_kernel_size_3) {
     const at::Tensor f1 =
         literal({1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12}, {1, 1, 3, 4}, dtype);
     const at::Tensor f2 = literal({1, 0, 2, 1, 0, 1, 1, 3, 2, 1, 0, 1}, {1, 1, 3, 4}, dtype);
-    const at::Tensor out = run_forward(f1, f2, config(3, 1, 1, 1, 1, 0, 0, false));
+    const at::Tensor out = run_forward(f1, f2, CorrConfig{3, 1, 1, 1, 1, 0, 0, false});
     // d = -1, x = 0: rows (0 + 2 + 0) + (0 + 0 + 7) + (0 + 20 + 11) = 40
     // d = -1, x = 1: (2 + 0 + 8) + (0 + 7 + 8) + (20 + 11 + 0) = 56
     // d =  0, x = 0: (1 + 0 + 6) + (0 + 6 + 7) + (18 + 10 + 0) = 48
@@ -232,7 +219,7 @@ TEST(multiply_kernel_size_3) {
 TEST(multiply_strides_2) {
   for_each_isa_and_dtype([](at::ScalarType dtype) {
     const at::Tensor f1 = row({1, 2, 3, 4, 5}, dtype), f2 = row({6, 7, 8, 9, 10}, dtype);
-    const at::Tensor out = run_forward(f1, f2, config(1, 2, 2, 2, 2, 0, 0, false));
+    const at::Tensor out = run_forward(f1, f2, CorrConfig{1, 2, 2, 2, 2, 0, 0, false});
     const at::Tensor expected = literal(
         {
             0, 18, 40,  // d = -2: 1*f2[-2], 3*f2[0], 5*f2[2]
@@ -249,15 +236,15 @@ TEST(output_shapes) {
   const at::Tensor f = at::zeros({2, 3, 7, 20});
   auto shape = [&](const CorrConfig& c) { return run_forward(f, f, c).sizes().vec(); };
   // k=1, D=4, pad=4: OW = 20 + 8 - 8 = 20, OC = 9
-  EXPECT_TRUE((shape(config(1, 4, 4, 1, 1, 0, 0, false)) == std::vector<int64_t>{2, 9, 7, 20}));
+  EXPECT_TRUE((shape(CorrConfig{1, 4, 4, 1, 1, 0, 0, false}) == std::vector<int64_t>{2, 9, 7, 20}));
   // k=3, D=4, pad=2, s1=2: OW = ceil((24 - 10) / 2) = 7, OH = ceil(5 / 2) = 3
-  EXPECT_TRUE((shape(config(3, 4, 2, 2, 1, 0, 0, false)) == std::vector<int64_t>{2, 9, 3, 7}));
+  EXPECT_TRUE((shape(CorrConfig{3, 4, 2, 2, 1, 0, 0, false}) == std::vector<int64_t>{2, 9, 3, 7}));
   // s2 = 3, D = 4: R = 1 -> OC = 3 (two directions), 2 (single direction)
-  EXPECT_TRUE((shape(config(1, 4, 0, 1, 3, 0, 0, false)) == std::vector<int64_t>{2, 3, 7, 12}));
-  EXPECT_TRUE((shape(config(1, 4, 0, 1, 3, 1, 0, false)) == std::vector<int64_t>{2, 2, 7, 12}));
-  EXPECT_TRUE((shape(config(1, 4, 0, 1, 3, -1, 0, false)) == std::vector<int64_t>{2, 2, 7, 12}));
+  EXPECT_TRUE((shape(CorrConfig{1, 4, 0, 1, 3, 0, 0, false}) == std::vector<int64_t>{2, 3, 7, 12}));
+  EXPECT_TRUE((shape(CorrConfig{1, 4, 0, 1, 3, 1, 0, false}) == std::vector<int64_t>{2, 2, 7, 12}));
+  EXPECT_TRUE((shape(CorrConfig{1, 4, 0, 1, 3, -1, 0, false}) == std::vector<int64_t>{2, 2, 7, 12}));
   // D = 0: a single channel, f1 . f2 / C
-  EXPECT_TRUE((shape(config(1, 0, 0, 1, 1, 0, 0, false)) == std::vector<int64_t>{2, 1, 7, 20}));
+  EXPECT_TRUE((shape(CorrConfig{1, 0, 0, 1, 1, 0, 0, false}) == std::vector<int64_t>{2, 1, 7, 20}));
 }
 
 MSFNET_TEST_MAIN()
