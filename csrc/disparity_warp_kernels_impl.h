@@ -75,11 +75,54 @@ void warp_forward_rows(const DisparityWarpGeometry& g, const T* feature, Strides
     T* valid_row = valid + row * W;
     row_samples(disparity + n * ds.n + y * ds.h, ds.w, W, left.data, right.data,
                 weight_left.data, weight_right.data, valid_row);
+    // Written directly: streaming the rows out through a cached copy was
+    // slower here (the gathers, not the output, bound this loop).
     for (int64_t c = 0; c < g.channels; ++c) {
       warp_channel_row(feature + n * fs.n + c * fs.c + y * fs.h, left.data, right.data,
                        weight_left.data, weight_right.data, valid_row, W,
                        out + ((n * g.channels + c) * g.height + y) * W);
     }
+  }
+}
+
+// Channels scattered together: the positions and weights of x are loaded
+// once for all of them.
+constexpr int kWarpChannelGroup = 4;
+
+// Feature gradient of `count` (<= kWarpChannelGroup) channels of one row:
+// (1 - a) g goes to L and a g to R. The two go to separate scratch rows: with
+// a smooth disparity R of x is L of x + 1, and adding both into one row
+// would chain every update through the previous store. Invalid positions
+// have zero weights and L = R = 0; the select keeps a NaN or inf gradient
+// there from reaching column 0.
+template <typename T>
+void warp_feature_grad_rows(const T* const* go, int count, const int32_t* l,
+                            const int32_t* r, const T* wl, const T* wr, const T* v,
+                            int64_t width, T* left_parts, T* right_parts, T* const* gf) {
+  for (int64_t k = 0; k < count * width; ++k) left_parts[k] = right_parts[k] = T(0);
+  if (count == kWarpChannelGroup) {
+    for (int64_t x = 0; x < width; ++x) {
+      const bool inside = v[x] != T(0);
+      const int32_t lx = l[x], rx = r[x];
+      const T a = wl[x], b = wr[x];
+#pragma GCC unroll 4
+      for (int k = 0; k < kWarpChannelGroup; ++k) {
+        const T gv = inside ? go[k][x] : T(0);
+        left_parts[k * width + lx] += a * gv;
+        right_parts[k * width + rx] += b * gv;
+      }
+    }
+  } else {
+    for (int k = 0; k < count; ++k) {
+      for (int64_t x = 0; x < width; ++x) {
+        const T gv = v[x] != T(0) ? go[k][x] : T(0);
+        left_parts[k * width + l[x]] += wl[x] * gv;
+        right_parts[k * width + r[x]] += wr[x] * gv;
+      }
+    }
+  }
+  for (int k = 0; k < count; ++k) {
+    write_sum_row(gf[k], left_parts + k * width, right_parts + k * width, width);
   }
 }
 
@@ -91,38 +134,30 @@ void warp_backward_rows(const DisparityWarpGeometry& g, const T* grad, Strides4 
   const int64_t W = g.width;
   Scratch<int32_t> left(W), right(W);
   Scratch<T> weight_left(W), weight_right(W), valid(W);
-  // The right-hand contributions go to a separate row: with a smooth
-  // disparity R of x is L of x + 1, and adding both into one row would chain
-  // every update through the previous store.
-  Scratch<T> right_part(W);
+  Scratch<T> left_parts(kWarpChannelGroup * W), right_parts(kWarpChannelGroup * W);
   for (int64_t row = row_begin; row < row_end; ++row) {
     const int64_t n = row / g.height, y = row % g.height;
     row_samples(disparity + n * ds.n + y * ds.h, ds.w, W, left.data, right.data,
                 weight_left.data, weight_right.data, valid.data);
-    const int32_t* l = left.data;
-    const int32_t* r = right.data;
-    const T* wl = weight_left.data;
-    const T* wr = weight_right.data;
-    const T* v = valid.data;
     T* gd = grad_disparity + row * W;
     for (int64_t x = 0; x < W; ++x) gd[x] = T(0);
-    for (int64_t c = 0; c < g.channels; ++c) {
-      const T* go = grad + n * gs.n + c * gs.c + y * gs.h;
-      const T* f = feature + n * fs.n + c * fs.c + y * fs.h;
-      T* gf = grad_feature + ((n * g.channels + c) * g.height + y) * W;
-      T* part = right_part.data;
-      for (int64_t x = 0; x < W; ++x) gf[x] = part[x] = T(0);
-      for (int64_t x = 0; x < W; ++x) {
-        // Invalid positions have zero weights and L = R = 0; the select keeps
-        // a NaN or inf gradient there from reaching column 0.
-        const T gv = v[x] != T(0) ? go[x] : T(0);
-        gf[l[x]] += wl[x] * gv;
-        part[r[x]] += wr[x] * gv;
+    for (int64_t c0 = 0; c0 < g.channels; c0 += kWarpChannelGroup) {
+      const int count = static_cast<int>(min_i64(kWarpChannelGroup, g.channels - c0));
+      const T* go[kWarpChannelGroup];
+      T* gf[kWarpChannelGroup];
+      for (int k = 0; k < count; ++k) {
+        const int64_t c = c0 + k;
+        go[k] = grad + n * gs.n + c * gs.c + y * gs.h;
+        gf[k] = grad_feature + ((n * g.channels + c) * g.height + y) * W;
+        warp_disparity_grad_row(go[k], feature + n * fs.n + c * fs.c + y * fs.h, left.data,
+                                right.data, valid.data, W, gd);
       }
-      warp_disparity_grad_row(go, f, l, r, v, W, gd);
-      for (int64_t x = 0; x < W; ++x) gf[x] += part[x];
+      warp_feature_grad_rows(go, count, left.data, right.data, weight_left.data,
+                             weight_right.data, valid.data, W, left_parts.data,
+                             right_parts.data, gf);
     }
   }
+  streaming_fence();
 }
 
 }  // namespace

@@ -111,6 +111,19 @@ void write_scaled_row(T* dst, const T* src, int64_t count, T scale, bool take_ab
   }
 }
 
+// dst[i] = a[i] + b[i] for i < count, streaming the aligned middle of dst.
+template <typename T>
+void write_sum_row(T* dst, const T* a, const T* b, int64_t count) {
+  typedef typename VectorOf<T>::type V;
+  constexpr int64_t lanes = kVectorBytes / sizeof(T);
+  int64_t i = 0;
+  for (; i < count && reinterpret_cast<uintptr_t>(dst + i) % kVectorBytes != 0; ++i) {
+    dst[i] = a[i] + b[i];
+  }
+  for (; i + lanes <= count; i += lanes) stream(dst + i, load<V>(a + i) + load<V>(b + i));
+  for (; i < count; ++i) dst[i] = a[i] + b[i];
+}
+
 // Zero-initialised scratch memory, owned by one kernel call.
 template <typename T>
 struct Scratch {
