@@ -138,7 +138,6 @@ def bench_copy(repeats: int, mbytes: int = 256) -> dict:
     r = bench(lambda: dst.copy_(src), repeats)
     moved = 2 * numel * 4
     r.update(mbytes=mbytes, bytes_moved=moved, gbytes_per_s=moved / r["min_s"] / 1e9)
-    del src, dst
     return r
 
 
@@ -205,7 +204,6 @@ def bench_correlation(label: str, n: int, c: int, h: int, w: int, d: int, repeat
         "reference_forward_backward": bench(ref_fwd_bwd, repeats, setup=clear),
         "shift_multiply_forward_backward": bench(shift_fwd_bwd, repeats, setup=clear),
     }
-    del a1, a2
 
     def gf(flops, key):
         rate = flops / res[key]["min_s"] / 1e9
@@ -312,14 +310,12 @@ def bench_warp(repeats: int, copy_gbps: float, n=2, c=32, h=384, w=768, d_max=64
         "reference_forward_backward": bench(ref_fwd_bwd, repeats, setup=clear),
         "grid_sample_forward_backward": bench(gs_fwd_bwd, repeats, setup=clear),
     }
-    del fe, di
 
     # Informational: what a freshly allocated (N, C, H, W) output costs over a
     # preallocated one (first-touch page faults; the ops allocate their outputs).
     prealloc = torch.empty(n, c, h, w)
     fill_pre = bench(lambda: prealloc.fill_(1.0), repeats)
     fill_new = bench(lambda: torch.empty(n, c, h, w).fill_(1.0), repeats)
-    del prealloc
     alloc_cost = fill_new["min_s"] - fill_pre["min_s"]
 
     big = n * c * h * w * 4  # bytes of one (N, C, H, W) float32 tensor
@@ -405,7 +401,8 @@ def main(argv=None) -> int:
         "cpu_busy_percent_before": cpu_busy_percent(),
     }
     print("msfnet-caffe operator benchmark")
-    print(f"  torch {header['torch']}, python {header['python']}, threads {threads} (os.cpu_count {header['cpu_count']})")
+    print(f"  torch {header['torch']}, python {header['python']}, threads {threads} "
+          f"(os.cpu_count {header['cpu_count']})")
     print(f"  kernel ISA (msfnet_caffe.ops.cpu_isa): {header['cpu_isa']}")
     print(f"  CPU: {header['cpu_model']}")
     busy = []

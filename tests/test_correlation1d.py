@@ -385,13 +385,16 @@ def test_backward_rejects_wrong_grad_shape(path):
 
 
 def test_mixed_devices_raise():
-    with pytest.raises((ValueError, RuntimeError), match="device"):
+    with pytest.raises(ValueError, match="correlation1d: f2 is on device meta but f1 is on device cpu"):
         OP(torch.zeros(1, 1, 1, 4), torch.zeros(1, 1, 1, 4, device="meta"), *params(1, 1, 1))
 
 
 def test_wrapper_checks_argument_types():
     f = torch.zeros(1, 1, 2, 6)
-    with pytest.raises((TypeError, RuntimeError)):
+    with pytest.raises(TypeError, match="correlation1d: max_displacement must be an int, got 1.5"):
         ops.correlation1d(f, f, max_displacement=1.5)
-    with pytest.raises(TypeError):
+    with pytest.raises(TypeError, match="correlation1d: stride_2 must be an int, got True"):
+        ops.correlation1d(f, f, max_displacement=1, stride_2=True)
+    with pytest.raises(TypeError, match="correlation_type"):
         ops.correlation1d(f, f, max_displacement=1, correlation_type=None)
+

@@ -132,6 +132,11 @@ def test_opcheck(generator):
     torch.library.opcheck(BACKWARD_OP, (grad, f.detach(), d.detach()))
 
 
+def test_mixed_devices_raise():
+    with pytest.raises(ValueError, match="disparity_warp: disparity is on device meta but feature is on device cpu"):
+        OP(torch.zeros(1, 1, 1, 4), torch.zeros(1, 1, 1, 4, device="meta"))
+
+
 def test_cuda_kernel_is_the_reference():
     for name in ("msfnet_caffe::disparity_warp", "msfnet_caffe::disparity_warp_backward"):
         assert torch._C._dispatch_has_kernel_for_dispatch_key(name, "CUDA")
@@ -176,7 +181,8 @@ def test_non_contiguous_and_channels_last(generator):
     wide[..., ::2] = d
     variants = [
         (f.contiguous(memory_format=torch.channels_last), d, grad.contiguous(memory_format=torch.channels_last)),
-        (f.transpose(2, 3).contiguous().transpose(2, 3), wide[..., ::2], grad.transpose(0, 1).contiguous().transpose(0, 1)),
+        (f.transpose(2, 3).contiguous().transpose(2, 3), wide[..., ::2],
+         grad.transpose(0, 1).contiguous().transpose(0, 1)),
     ]
     for a, b, g in variants:
         for got, want in zip(OP(a, b) + BACKWARD_OP(g, a, b), expected):
@@ -221,5 +227,6 @@ def test_bad_inputs_raise_clear_errors(case, path):
 @pytest.mark.parametrize("path", ["cpu", "meta"])
 def test_backward_rejects_wrong_grad_shape(path):
     f, d = torch.zeros(1, 2, 3, 8, device=path), torch.zeros(1, 1, 3, 8, device=path)
-    with pytest.raises(ValueError, match=re.escape("grad_output must have feature's shape [1, 2, 3, 8], got [1, 1, 3, 8]")):
+    expected = "grad_output must have feature's shape [1, 2, 3, 8], got [1, 1, 3, 8]"
+    with pytest.raises(ValueError, match=re.escape(expected)):
         BACKWARD_OP(d, f, d)

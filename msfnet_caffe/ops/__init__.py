@@ -4,9 +4,9 @@ Importing this package loads the C++ operator library (``_library``) and then
 registers, from Python, what PyTorch expects there: fake kernels, autograd
 formulas and the pure-PyTorch references as CUDA kernels.
 """
-from . import _library, correlation1d as _correlation1d_module, disparity_warp as _disparity_warp_module
-from .correlation1d import correlation1d
-from .disparity_warp import disparity_warp
+from . import _library, correlation, warp
+from .correlation import correlation1d
+from .warp import disparity_warp
 from .reference import (
     correlation1d_backward_reference,
     correlation1d_reference,
@@ -16,8 +16,8 @@ from .reference import (
 from .shapes import Correlation1dGeometry, CorrelationType
 
 _library.load_library()
-_correlation1d_module.register()
-_disparity_warp_module.register()
+correlation.register()
+warp.register()
 
 
 def cpu_isa() -> str:

@@ -13,7 +13,13 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from .shapes import Correlation1dGeometry, CorrelationType, check_disparity_warp_inputs, check_grad_output
+from .shapes import (
+    Correlation1dGeometry,
+    CorrelationType,
+    check_correlation1d_backward_args,
+    check_disparity_warp_inputs,
+    check_grad_output,
+)
 
 
 def _f2_window(f2_extended: torch.Tensor, margin: int, start: int, span: int) -> torch.Tensor:
@@ -70,13 +76,6 @@ def correlation1d_reference(
         channels.append(F.avg_pool2d(per_pixel, kernel_size=g.kernel_size, stride=g.stride_1))
     out = torch.cat(channels, dim=1)
     return out.abs() if g.do_abs else out
-
-
-def check_correlation1d_backward_args(grad_output, f1, f2, *params) -> Correlation1dGeometry:
-    """The backward operator's checks: the forward's, and grad_output of the output's shape."""
-    g = Correlation1dGeometry.of(f1, f2, *params)
-    check_grad_output("correlation1d", grad_output, f1, "f1", g.output_shape, "the output's shape")
-    return g
 
 
 def correlation1d_backward_reference(

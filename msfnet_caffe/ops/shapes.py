@@ -41,10 +41,11 @@ class CorrelationType(enum.IntEnum):
             ) from None
 
 
-def _check_int(name: str, value: object) -> int:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise TypeError(f"{CORRELATION_OP}: {name} must be an int, got {value!r}")
-    return value
+def check_integer_params(**params: object) -> None:
+    """Each of Correlation1D's integer parameters must be an int (not a bool or float)."""
+    for name, value in params.items():
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise TypeError(f"{CORRELATION_OP}: {name} must be an int, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -98,9 +99,8 @@ class Correlation1dGeometry:
         check_same_kind(op, "f1", f1, "f2", f2)
         if f1.shape != f2.shape:
             raise ValueError(f"{op}: f1 and f2 must have the same shape, got f1 {shape_str(f1)} and f2 {shape_str(f2)}")
-        for name, value in (("kernel_size", kernel_size), ("max_displacement", max_displacement), ("pad", pad),
-                            ("stride_1", stride_1), ("stride_2", stride_2), ("single_direction", single_direction)):
-            _check_int(name, value)
+        check_integer_params(kernel_size=kernel_size, max_displacement=max_displacement, pad=pad,
+                             stride_1=stride_1, stride_2=stride_2, single_direction=single_direction)
         if kernel_size < 1 or kernel_size % 2 != 1:
             raise ValueError(f"{op}: kernel_size must be odd and >= 1, got {kernel_size}")
         if max_displacement < 0:
@@ -200,6 +200,8 @@ def check_disparity_warp_inputs(feature: torch.Tensor, disparity: torch.Tensor) 
             f"{op}: disparity must have shape (N, 1, H, W) = [{n}, 1, {h}, {w}] to match feature of shape "
             f"{shape_str(feature)}, got {shape_str(disparity)}"
         )
+    if w >= 2**31 - 1:
+        raise ValueError(f"{op}: feature width must be below 2^31 - 1, got shape {shape_str(feature)}")
 
 
 def check_grad_output(op: str, grad_output: torch.Tensor, ref: torch.Tensor, ref_name: str,
@@ -210,3 +212,10 @@ def check_grad_output(op: str, grad_output: torch.Tensor, ref: torch.Tensor, ref
         raise ValueError(
             f"{op}: grad_output must have {what} [{', '.join(str(s) for s in expected)}], got {shape_str(grad_output)}"
         )
+
+
+def check_correlation1d_backward_args(grad_output, f1, f2, *params) -> Correlation1dGeometry:
+    """The backward operator's checks: the forward's, and grad_output of the output's shape."""
+    g = Correlation1dGeometry.of(f1, f2, *params)
+    check_grad_output("correlation1d", grad_output, f1, "f1", g.output_shape, "the output's shape")
+    return g

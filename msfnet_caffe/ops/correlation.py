@@ -6,7 +6,7 @@ from __future__ import annotations
 import torch
 
 from . import reference
-from .shapes import Correlation1dGeometry, CorrelationType
+from .shapes import Correlation1dGeometry, CorrelationType, check_correlation1d_backward_args, check_integer_params
 
 _OP = "msfnet_caffe::correlation1d"
 _BACKWARD_OP = "msfnet_caffe::correlation1d_backward"
@@ -40,6 +40,8 @@ def correlation1d(
     pad = D and k = s1 = s2 = 1: out[c, y, x] = mean_ch f1[ch, y, x] f2[ch, y, x + c - D].
     Differentiable in f1 and f2.
     """
+    check_integer_params(kernel_size=kernel_size, max_displacement=max_displacement, pad=pad,
+                         stride_1=stride_1, stride_2=stride_2, single_direction=single_direction)
     kind = CorrelationType.parse(correlation_type)
     return torch.ops.msfnet_caffe.correlation1d(f1, f2, kernel_size, max_displacement, pad, stride_1, stride_2,
                                                 single_direction, int(kind), do_abs)
@@ -53,8 +55,8 @@ def _fake(f1, f2, kernel_size, max_displacement, pad, stride_1, stride_2, single
 
 def _fake_backward(grad_output, f1, f2, kernel_size, max_displacement, pad, stride_1, stride_2, single_direction,
                    correlation_type, do_abs):
-    reference.check_correlation1d_backward_args(grad_output, f1, f2, kernel_size, max_displacement, pad, stride_1,
-                                                stride_2, single_direction, correlation_type, do_abs)
+    check_correlation1d_backward_args(grad_output, f1, f2, kernel_size, max_displacement, pad, stride_1, stride_2,
+                                      single_direction, correlation_type, do_abs)
     return (torch.empty_like(f1, memory_format=torch.contiguous_format),
             torch.empty_like(f2, memory_format=torch.contiguous_format))
 
@@ -71,19 +73,12 @@ def _backward(ctx, grad_output):
     return (grad_f1, grad_f2) + (None,) * len(ctx.params)
 
 
-def _reference_kernel(f1, f2, *params):
-    return reference.correlation1d_reference(f1, f2, *params)
-
-
-def _reference_backward_kernel(grad_output, f1, f2, *params):
-    return reference.correlation1d_backward_reference(grad_output, f1, f2, *params)
-
-
 def register() -> None:
     """Registers the fake kernels, the autograd formula and the CUDA (reference)
     kernels of the operators defined by the C++ library."""
     torch.library.register_fake(_OP)(_fake)
     torch.library.register_fake(_BACKWARD_OP)(_fake_backward)
     torch.library.register_autograd(_OP, _backward, setup_context=_setup_context)
-    torch.library.register_kernel(_OP, "cuda")(_reference_kernel)
-    torch.library.register_kernel(_BACKWARD_OP, "cuda")(_reference_backward_kernel)
+    # The references take the operators' arguments in schema order.
+    torch.library.register_kernel(_OP, "cuda")(reference.correlation1d_reference)
+    torch.library.register_kernel(_BACKWARD_OP, "cuda")(reference.correlation1d_backward_reference)
