@@ -174,7 +174,7 @@ void forward_rows(const Correlation1dGeometry& g, const T* f1, Strides4 f1s,
         T* o = out_row + c * plane;
         if (g.kernel_size == 1 && g.stride_1 == 1) {
           // The common case (DispNetC, MSFNet): the product row is the output
-          // row; one vectorisable pass scales it.
+          // row, streamed out scaled.
           write_scaled_row(o, p, g.out_width, scale, g.do_abs);
           continue;
         }
