@@ -1,0 +1,38 @@
+"""Caffe's protobuf text format (``.prototxt``), parsed and printed by hand, without a protobuf dependency.
+
+* :func:`parse` / :func:`parse_file` turn text into a :class:`Message` tree of :class:`Field` occurrences, each
+  value typed by its literal (int, float, str, bool, :class:`EnumValue`, nested Message) and located
+  (file, 1-based line and column). Malformed text raises :class:`PrototxtSyntaxError` (a ValueError) whose text
+  is ``file:line:column: expected ..., got ...``.
+* :func:`to_text` prints a Message as canonical Caffe-style text; ``parse(to_text(m)) == m``.
+* :func:`to_dict` / :func:`from_dict` convert to and from plain nested dicts and lists; :func:`json_name` gives
+  protobuf's lowerCamelCase JSON field names.
+
+No schema is applied here: whether ``lr_mult: 1`` is a float, or ``pad`` is repeated, is decided by the layer
+registry built on top of this package.
+"""
+from .convert import from_dict, json_name, to_dict
+from .errors import PrototxtSyntaxError
+from .nodes import EnumValue, Field, Location, Message, is_identifier, values_equal
+from .parser import parse, parse_file, parse_number
+from .printer import format_float, format_string, format_value, to_text
+
+__all__ = [
+    "EnumValue",
+    "Field",
+    "Location",
+    "Message",
+    "PrototxtSyntaxError",
+    "format_float",
+    "format_string",
+    "format_value",
+    "from_dict",
+    "is_identifier",
+    "json_name",
+    "parse",
+    "parse_file",
+    "parse_number",
+    "to_dict",
+    "to_text",
+    "values_equal",
+]
