@@ -8,21 +8,30 @@
 * :func:`to_dict` / :func:`from_dict` convert to and from plain nested dicts and lists; :func:`json_name` gives
   protobuf's lowerCamelCase JSON field names.
 
-No schema is applied here: whether ``lr_mult: 1`` is a float, or ``pad`` is repeated, is decided by the layer
-registry built on top of this package.
+The tree itself applies no schema. :class:`MessageSchema` (``schema.py``) declares a caffe.proto message's
+fields (types, defaults, repeated, enums, nested messages) and reads a Message into typed :class:`Params`,
+with a :class:`SchemaError` (``file:line:column: ...``) for an unknown field, a wrong type or a missing
+required field.
 """
 from .convert import from_dict, json_name, to_dict
 from .errors import PrototxtSyntaxError
 from .nodes import EnumValue, Field, Location, Message, is_identifier, values_equal
 from .parser import parse, parse_file, parse_number
 from .printer import format_float, format_string, format_value, to_text
+from .schema import FieldSpec, Kind, MessageSchema, Params, SchemaError, field
 
 __all__ = [
     "EnumValue",
     "Field",
+    "FieldSpec",
+    "Kind",
     "Location",
     "Message",
+    "MessageSchema",
+    "Params",
     "PrototxtSyntaxError",
+    "SchemaError",
+    "field",
     "format_float",
     "format_string",
     "format_value",
