@@ -1,0 +1,84 @@
+"""caffe.proto messages shared by many layers and by the Net: FillerParameter, ParamSpec, BlobShape,
+NetStateRule and the layer-independent part of LayerParameter. Defaults are caffe.proto's."""
+from __future__ import annotations
+
+import enum
+
+from msfnet_caffe.proto import Kind, MessageSchema, field
+
+
+class Phase(enum.IntEnum):
+    """caffe.proto's Phase."""
+
+    TRAIN = 0
+    TEST = 1
+
+
+class VarianceNorm(enum.IntEnum):
+    """FillerParameter.VarianceNorm: which fan the xavier and msra fillers divide by."""
+
+    FAN_IN = 0
+    FAN_OUT = 1
+    AVERAGE = 2
+
+
+FILLER_PARAMETER = MessageSchema(
+    "FillerParameter",
+    field("type", Kind.STRING, "constant"),
+    field("value", Kind.FLOAT, 0.0),
+    field("min", Kind.FLOAT, 0.0),
+    field("max", Kind.FLOAT, 1.0),
+    field("mean", Kind.FLOAT, 0.0),
+    field("std", Kind.FLOAT, 1.0),
+    field("sparse", Kind.INT32, -1),
+    field("variance_norm", Kind.ENUM, VarianceNorm.FAN_IN, enum=VarianceNorm),
+)
+
+BLOB_SHAPE = MessageSchema("BlobShape", field("dim", Kind.INT64, repeated=True))
+
+
+class DimCheckMode(enum.IntEnum):
+    """ParamSpec.DimCheckMode: how strictly shared parameters' shapes must agree."""
+
+    STRICT = 0
+    PERMISSIVE = 1
+
+
+PARAM_SPEC = MessageSchema(
+    "ParamSpec",
+    field("name", Kind.STRING, ""),
+    field("share_mode", Kind.ENUM, DimCheckMode.STRICT, enum=DimCheckMode),
+    field("lr_mult", Kind.FLOAT, 1.0),
+    field("decay_mult", Kind.FLOAT, 1.0),
+)
+
+NET_STATE_RULE = MessageSchema(
+    "NetStateRule",
+    field("phase", Kind.ENUM, None, enum=Phase),
+    field("min_level", Kind.INT32, None),
+    field("max_level", Kind.INT32, None),
+    field("stage", Kind.STRING, repeated=True),
+    field("not_stage", Kind.STRING, repeated=True),
+)
+
+NET_STATE = MessageSchema(
+    "NetState",
+    field("phase", Kind.ENUM, Phase.TEST, enum=Phase),
+    field("level", Kind.INT32, 0),
+    field("stage", Kind.STRING, repeated=True),
+)
+
+# LayerParameter without the per-layer xxx_param messages, which the registry adds from the layer classes.
+LAYER_PARAMETER_BASE = MessageSchema(
+    "LayerParameter",
+    field("name", Kind.STRING, ""),
+    field("type", Kind.STRING, ""),
+    field("bottom", Kind.STRING, repeated=True),
+    field("top", Kind.STRING, repeated=True),
+    field("phase", Kind.ENUM, Phase.TRAIN, enum=Phase),
+    field("loss_weight", Kind.FLOAT, repeated=True),
+    field("param", Kind.MESSAGE, repeated=True, message=PARAM_SPEC),
+    field("propagate_down", Kind.BOOL, repeated=True),
+    field("include", Kind.MESSAGE, repeated=True, message=NET_STATE_RULE),
+    field("exclude", Kind.MESSAGE, repeated=True, message=NET_STATE_RULE),
+)
