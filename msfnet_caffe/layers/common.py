@@ -68,6 +68,22 @@ NET_STATE = MessageSchema(
     field("stage", Kind.STRING, repeated=True),
 )
 
+class Normalization(enum.IntEnum):
+    """LossParameter.NormalizationMode."""
+
+    FULL = 0
+    VALID = 1
+    BATCH_SIZE = 2
+    NONE = 3
+
+
+LOSS_PARAMETER = MessageSchema(
+    "LossParameter",
+    field("ignore_label", Kind.INT32, None),
+    field("normalization", Kind.ENUM, Normalization.VALID, enum=Normalization),
+    field("normalize", Kind.BOOL, None),
+)
+
 # LayerParameter without the per-layer xxx_param messages, which the registry adds from the layer classes.
 LAYER_PARAMETER_BASE = MessageSchema(
     "LayerParameter",
@@ -81,4 +97,5 @@ LAYER_PARAMETER_BASE = MessageSchema(
     field("propagate_down", Kind.BOOL, repeated=True),
     field("include", Kind.MESSAGE, repeated=True, message=NET_STATE_RULE),
     field("exclude", Kind.MESSAGE, repeated=True, message=NET_STATE_RULE),
+    field("loss_param", Kind.MESSAGE, message=LOSS_PARAMETER),
 )

@@ -1,0 +1,165 @@
+"""Caffe's Layer, on PyTorch.
+
+A layer is built from its :class:`LayerSpec` (the parsed LayerParameter) and then set up once, by the Net, in
+Caffe's fixed sequence (``Layer::SetUp``): check the number of bottoms and tops against the class's declared
+arity, let the layer create its learnable blobs for the bottom shapes (``layer_setup``, Caffe's LayerSetUp),
+and compute the top shapes (``top_shapes``, Caffe's Reshape). ``forward`` then maps bottom tensors to top
+tensors; gradients come from autograd (or from the custom operators' registered backward).
+
+Subclasses declare, as class attributes:
+
+- ``type_name``: the Caffe type string (``"Convolution"``);
+- ``param_field`` and ``param_schema``: the ``xxx_param`` field of LayerParameter the layer reads and its
+  caffe.proto message (None when the layer has no parameters);
+- the arity, as Caffe's ``ExactNumBottomBlobs`` / ``MinBottomBlobs`` / ``MaxBottomBlobs`` and the same for tops
+  (None: not constrained);
+- ``is_loss``: True for loss layers, whose first top gets loss_weight 1 unless the prototxt says otherwise;
+- ``feeds_tops``: True for layers whose tops the caller feeds (Input): the Net does not call their forward.
+
+Every check failure is a :class:`LayerError` that starts with the layer's ``file:line:column`` and names the
+layer and its type.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar, Sequence
+
+import torch
+from torch import nn
+
+from msfnet_caffe.proto import Location, MessageSchema, Params
+
+from . import fillers
+from .common import Phase
+
+Shape = tuple[int, ...]
+
+__all__ = ["Layer", "LayerError", "LayerSpec", "Shape", "shape_str"]
+
+
+def shape_str(shape: Sequence[int]) -> str:
+    """Caffe's way of printing a shape: ``2 3 4 5 (120)``."""
+    count = 1
+    for dim in shape:
+        count *= dim
+    return " ".join(str(d) for d in shape) + f" ({count})"
+
+
+class LayerError(ValueError):
+    """A layer that cannot be built or set up; the message starts with ``file:line:column: layer 'name' (Type)``."""
+
+    def __init__(self, location: Location, layer_name: str, layer_type: str, message: str):
+        super().__init__(f"{location}: layer '{layer_name}' ({layer_type}): {message}")
+        self.location = location
+        self.layer_name = layer_name
+        self.reason = message
+
+
+@dataclass(frozen=True)
+class LayerSpec:
+    """One layer as the prototxt declares it, after the schema was applied.
+
+    ``layer`` is the whole LayerParameter; ``params`` the layer type's own ``xxx_param`` (its defaults when the
+    prototxt leaves it out; None for a type without parameters); ``phase`` the phase the layer runs in (the
+    net's, as Caffe sets it).
+    """
+
+    name: str
+    type: str
+    bottoms: tuple[str, ...]
+    tops: tuple[str, ...]
+    layer: Params
+    params: Params | None
+    location: Location
+    phase: Phase = Phase.TRAIN
+
+    def error(self, message: str, location: Location | None = None) -> LayerError:
+        """A LayerError for this layer, located at ``location`` (default: the layer's own)."""
+        return LayerError(location or self.location, self.name, self.type, message)
+
+
+class Layer(nn.Module):
+    """Base class of all layers (see the module docstring for what subclasses declare)."""
+
+    type_name: ClassVar[str] = ""
+    param_field: ClassVar[str | None] = None
+    param_schema: ClassVar[MessageSchema | None] = None
+    exact_bottoms: ClassVar[int | None] = None
+    min_bottoms: ClassVar[int | None] = None
+    max_bottoms: ClassVar[int | None] = None
+    exact_tops: ClassVar[int | None] = None
+    min_tops: ClassVar[int | None] = None
+    max_tops: ClassVar[int | None] = None
+    is_loss: ClassVar[bool] = False
+    feeds_tops: ClassVar[bool] = False
+
+    def __init__(self, spec: LayerSpec):
+        super().__init__()
+        self.spec = spec
+        # Caffe's learnable blobs of this layer, in Caffe's order (e.g. weight, bias).
+        self.blobs = nn.ParameterList()
+        # Random source of forward-time randomness (Dropout's mask, DummyData's fillers); the Net sets it to its
+        # seeded generator, None means torch's global one.
+        self.generator: torch.Generator | None = None
+
+    @property
+    def params(self) -> Params | None:
+        """The layer type's own parameter message (``convolution_param`` for a Convolution)."""
+        return self.spec.params
+
+    def error(self, message: str, location: Location | None = None) -> LayerError:
+        return self.spec.error(message, location)
+
+    # --- Caffe's SetUp sequence -----------------------------------------------------------------------------
+
+    def setup(self, bottom_shapes: Sequence[Shape], generator: torch.Generator | None = None) -> list[Shape]:
+        """Caffe's ``Layer::SetUp``: checks the arity, creates the blobs and returns the top shapes."""
+        self.check_arity()
+        bottom_shapes = [tuple(int(d) for d in shape) for shape in bottom_shapes]
+        self.layer_setup(bottom_shapes, generator)
+        tops = [tuple(int(d) for d in shape) for shape in self.top_shapes(bottom_shapes)]
+        if len(tops) != len(self.spec.tops):
+            raise self.error(f"produces {len(tops)} tops but the prototxt names {len(self.spec.tops)}")
+        for name, shape in zip(self.spec.tops, tops):
+            if any(d < 0 for d in shape):
+                raise self.error(f"top '{name}' would have the negative shape {list(shape)}")
+        return tops
+
+    def check_arity(self) -> None:
+        """Caffe's ``CheckBlobCounts`` against the declared arity."""
+        for what, count, exact, low, high in (
+            ("bottom", len(self.spec.bottoms), self.exact_bottoms, self.min_bottoms, self.max_bottoms),
+            ("top", len(self.spec.tops), self.exact_tops, self.min_tops, self.max_tops),
+        ):
+            if exact is not None and count != exact:
+                raise self.error(f"takes exactly {exact} {what} blob{'s' if exact != 1 else ''}, got {count}")
+            if low is not None and count < low:
+                raise self.error(f"takes at least {low} {what} blob{'s' if low != 1 else ''}, got {count}")
+            if high is not None and count > high:
+                raise self.error(f"takes at most {high} {what} blob{'s' if high != 1 else ''}, got {count}")
+
+    def layer_setup(self, bottom_shapes: list[Shape], generator: torch.Generator | None) -> None:
+        """Caffe's LayerSetUp: reads parameters and creates the learnable blobs. Default: nothing to do."""
+
+    def top_shapes(self, bottom_shapes: list[Shape]) -> list[Shape]:
+        """Caffe's Reshape: the top shapes for these bottom shapes (the shape rule in the class docstring)."""
+        raise NotImplementedError(f"{type(self).__name__} does not define top_shapes")
+
+    def forward(self, *bottoms: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """The tops for these bottoms, as a tuple in the order of the prototxt's tops."""
+        raise NotImplementedError(f"{type(self).__name__} does not define forward")
+
+    # --- helpers for subclasses -----------------------------------------------------------------------------
+
+    def add_blob(self, shape: Shape, filler: Params | None, generator: torch.Generator | None) -> nn.Parameter:
+        """Appends a learnable blob of ``shape`` initialised by Caffe's ``filler`` (None: constant 0)."""
+        try:
+            data = fillers.fill(tuple(shape), filler, generator=generator)
+        except fillers.FillerError as error:
+            raise self.error(str(error)) from None
+        blob = nn.Parameter(data)
+        self.blobs.append(blob)
+        return blob
+
+    def extra_repr(self) -> str:
+        return f"name={self.spec.name!r}, bottoms={list(self.spec.bottoms)}, tops={list(self.spec.tops)}"

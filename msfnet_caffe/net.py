@@ -1,0 +1,294 @@
+"""Caffe's Net on PyTorch: a prototxt file becomes an ``nn.Module`` with Caffe's blob/top/bottom semantics.
+
+``Net(model, phase)`` follows ``Net::Init``:
+
+- the NetState (phase, level, stages) selects layers by their include / exclude rules (``StateMeetsRule``);
+- net-level ``input`` / ``input_shape`` / ``input_dim`` declare fed blobs, as do Input layers;
+- layers are set up in file order; a bottom must have been produced by an earlier layer; a top that repeats
+  the bottom of the same index is in place (the blob name is rebound to the new tensor: no tensor autograd
+  needs is ever mutated); any other top name that already exists is an error;
+- blobs that no later layer consumes are the outputs; a loss layer's first top has loss_weight 1 unless the
+  prototxt gives ``loss_weight`` (one per top), every other top 0;
+- parameters with the same ``param { name: ... }`` are one shared ``nn.Parameter`` (Caffe shares data and
+  diff, so the gradient is the sum over the uses).
+
+Shape inference runs at build time and logs Caffe's lines (``Top shape: 2 6 9 11 (1188)``). Every error is a
+SchemaError or LayerError that names the file, line and column, and the layer and blob concerned.
+"""
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Mapping
+
+import torch
+from torch import nn
+
+from msfnet_caffe.layers import registry
+from msfnet_caffe.layers.base import Layer, LayerError, Shape, shape_str
+from msfnet_caffe.layers.common import BLOB_SHAPE, NET_STATE, DimCheckMode, Phase
+from msfnet_caffe.proto import Kind, Location, Message, MessageSchema, Params, field, parse, parse_file
+
+__all__ = ["Net", "NetError", "ParamInfo"]
+
+log = logging.getLogger("msfnet_caffe.net")
+
+
+class NetError(ValueError):
+    """A net-level problem (not tied to one layer): the message starts with ``file:line:column``."""
+
+    def __init__(self, location: Location, message: str):
+        super().__init__(f"{location}: {message}")
+        self.location = location
+
+
+def net_parameter_schema() -> MessageSchema:
+    """NetParameter with the LayerParameter of the currently registered layer types."""
+    return MessageSchema(
+        "NetParameter",
+        field("name", Kind.STRING, ""),
+        field("input", Kind.STRING, repeated=True),
+        field("input_shape", Kind.MESSAGE, repeated=True, message=BLOB_SHAPE),
+        field("input_dim", Kind.INT32, repeated=True),
+        field("force_backward", Kind.BOOL, False),
+        field("state", Kind.MESSAGE, message=NET_STATE),
+        field("debug_info", Kind.BOOL, False),
+        field("layer", Kind.MESSAGE, repeated=True, message=registry.layer_parameter_schema()),
+    )
+
+
+@dataclass(frozen=True)
+class ParamInfo:
+    """A learnable parameter as the solver sees it (Caffe's learnable_params_ with their ParamSpecs)."""
+
+    layer: str
+    index: int
+    parameter: nn.Parameter
+    lr_mult: float
+    decay_mult: float
+
+
+def _rule_met(rule: Params, phase: Phase, level: int, stages: frozenset[str]) -> bool:
+    """Caffe's Net::StateMeetsRule."""
+    if rule.is_set("phase") and rule.phase != phase:
+        return False
+    if rule.is_set("min_level") and level < rule.min_level:
+        return False
+    if rule.is_set("max_level") and level > rule.max_level:
+        return False
+    if any(stage not in stages for stage in rule.stage):
+        return False
+    return not any(stage in stages for stage in rule.not_stage)
+
+
+class Net(nn.Module):
+    """A Caffe network built from prototxt (a path, prototxt text, or a parsed Message).
+
+    ``forward(**feeds)`` takes the fed blobs by name (net inputs and Input layers' tops) and returns the output
+    blobs by name; afterwards ``blobs`` holds every blob of that pass. ``layers`` / ``layer_names`` are in
+    execution order, ``params[layer]`` is the layer's list of Caffe blobs (weight, bias) in Caffe's shapes.
+    """
+
+    def __init__(self, model: str | Path | Message, phase: Phase | str = Phase.TEST, *, level: int = 0,
+                 stages: Iterable[str] = (), seed: int | None = None):
+        super().__init__()
+        message = self._load(model)
+        net = net_parameter_schema().read(message)
+        self.name = net.name
+        self.phase = phase if isinstance(phase, Phase) else Phase[str(phase).upper()]
+        self.level = level
+        self.stages = frozenset(stages)
+        self.force_backward = net.force_backward
+        generator = torch.Generator()
+        generator.manual_seed(seed if seed is not None else torch.initial_seed())
+
+        self.layers = nn.ModuleList()
+        self.layer_names: list[str] = []
+        self.blob_shapes: dict[str, Shape] = {}
+        self.fed_blobs: dict[str, Shape] = {}
+        self.loss_weights: dict[str, float] = {}
+        self._param_infos: list[ParamInfo] = []
+        self._declare_net_inputs(net, message.location)
+        consumed: set[str] = set()
+        shared: dict[str, tuple[str, int, nn.Parameter]] = {}
+        for layer_params in net.layer:
+            if not self._included(layer_params):
+                continue
+            layer = self._create(layer_params)
+            self._connect(layer, generator, consumed, shared)
+        self.outputs = [name for name in self.blob_shapes if name not in consumed]
+        log.info("Network initialization done.")
+
+    # --- building -------------------------------------------------------------------------------------------
+
+    @staticmethod
+    def _load(model: str | Path | Message) -> Message:
+        """A Message as is; a Path, or a str naming an existing file, is read; any other str is prototxt text."""
+        if isinstance(model, Message):
+            return model
+        if isinstance(model, Path) or os.path.isfile(model):
+            return parse_file(model)
+        return parse(model, "<string>")
+
+    def _declare_net_inputs(self, net: Params, location: Location) -> None:
+        """Net-level ``input`` with ``input_shape`` (one per input) or ``input_dim`` (four per input)."""
+        names = list(net.input)
+        if not names:
+            if net.input_shape or net.input_dim:
+                raise NetError(location, "input_shape / input_dim given without input names")
+            return
+        if net.input_shape and net.input_dim:
+            raise NetError(net.location_of("input_dim"), "give input_shape or input_dim, not both")
+        if net.input_shape:
+            if len(net.input_shape) != len(names):
+                raise NetError(net.location_of("input_shape"), f"{len(names)} inputs but {len(net.input_shape)} "
+                                                               f"input_shape entries")
+            shapes = [tuple(s.dim) for s in net.input_shape]
+        else:
+            if len(net.input_dim) != 4 * len(names):
+                raise NetError(net.location_of("input_dim"), f"{len(names)} inputs need {4 * len(names)} "
+                                                             f"input_dim values, got {len(net.input_dim)}")
+            dims = list(net.input_dim)
+            shapes = [tuple(dims[4 * i: 4 * i + 4]) for i in range(len(names))]
+        for name, shape in zip(names, shapes):
+            if name in self.blob_shapes:
+                raise NetError(net.location_of("input"), f"input '{name}' is declared twice")
+            self.blob_shapes[name] = shape
+            self.fed_blobs[name] = shape
+            log.info("Input %s: %s", name, shape_str(shape))
+
+    def _included(self, layer: Params) -> bool:
+        """Caffe's FilterNet: include rules (any met keeps) or exclude rules (any met drops), not both."""
+        if layer.include and layer.exclude:
+            raise LayerError(layer.location, layer.name, layer.type,
+                             "specify either include rules or exclude rules, not both")
+        if layer.include:
+            return any(_rule_met(r, self.phase, self.level, self.stages) for r in layer.include)
+        return not any(_rule_met(r, self.phase, self.level, self.stages) for r in layer.exclude)
+
+    def _create(self, layer_params: Params) -> Layer:
+        # Caffe gives every layer the net's phase.
+        layer = registry.create_layer(layer_params, phase=self.phase)
+        if layer.spec.name in self.layer_names:
+            raise layer.error(f"a layer named '{layer.spec.name}' already exists")
+        return layer
+
+    def _connect(self, layer: Layer, generator: torch.Generator, consumed: set[str],
+                 shared: dict[str, tuple[str, int, nn.Parameter]]) -> None:
+        spec = layer.spec
+        log.info("Creating Layer %s", spec.name)
+        for bottom in spec.bottoms:
+            if bottom not in self.blob_shapes:
+                known = ", ".join(self.blob_shapes) or "none"
+                raise layer.error(f"unknown bottom blob '{bottom}' (blobs so far: {known})",
+                                  spec.layer.location_of("bottom"))
+            log.info("%s <- %s", spec.name, bottom)
+        for index, top in enumerate(spec.tops):
+            in_place = index < len(spec.bottoms) and spec.bottoms[index] == top
+            if top in self.blob_shapes and not in_place:
+                raise layer.error(f"top blob '{top}' is produced by more than one layer (not in place)",
+                                  spec.layer.location_of("top"))
+            log.info("%s -> %s", spec.name, top)
+        log.info("Setting up %s", spec.name)
+        top_shapes = layer.setup([self.blob_shapes[b] for b in spec.bottoms], generator)
+        layer.generator = generator
+        consumed.update(spec.bottoms)
+        weights = self._loss_weights(layer)
+        for top, shape, weight in zip(spec.tops, top_shapes, weights):
+            self.blob_shapes[top] = shape
+            consumed.discard(top)  # an in-place top is a new value of the blob: an output unless consumed later
+            log.info("Top shape: %s", shape_str(shape))
+            if weight:
+                self.loss_weights[top] = weight
+                log.info("    with loss weight %s", weight)
+        if layer.feeds_tops:
+            for top, shape in zip(spec.tops, top_shapes):
+                self.fed_blobs[top] = shape
+        self._share_params(layer, shared)
+        self.layers.append(layer)
+        self.layer_names.append(spec.name)
+
+    @staticmethod
+    def _loss_weights(layer: Layer) -> list[float]:
+        spec = layer.spec
+        given = list(spec.layer.loss_weight)
+        if given:
+            if len(given) != len(spec.tops):
+                raise layer.error(f"loss_weight must be given once per top ({len(spec.tops)}), got {len(given)}",
+                                  spec.layer.location_of("loss_weight"))
+            return given
+        return [1.0 if layer.is_loss and i == 0 else 0.0 for i in range(len(spec.tops))]
+
+    def _share_params(self, layer: Layer, shared: dict[str, tuple[str, int, nn.Parameter]]) -> None:
+        """Caffe's AppendParam: ParamSpec names share blobs; lr_mult / decay_mult go with each owner."""
+        specs = list(layer.spec.layer.param)
+        if len(specs) > len(layer.blobs):
+            raise layer.error(f"{len(specs)} param specs but the layer has {len(layer.blobs)} blobs",
+                              layer.spec.layer.location_of("param"))
+        for index, blob in enumerate(layer.blobs):
+            spec = specs[index] if index < len(specs) else None
+            name = spec.name if spec is not None else ""
+            if name and name in shared:
+                owner_layer, owner_index, owner = shared[name]
+                if owner.shape != blob.shape:
+                    # Caffe's PERMISSIVE mode would share equal counts of different shapes; not supported here.
+                    mode = "" if spec.share_mode == DimCheckMode.STRICT else " (PERMISSIVE sharing of " \
+                        "differently shaped parameters is not supported)"
+                    raise layer.error(f"shared parameter '{name}' has shape {list(blob.shape)} here but "
+                                      f"{list(owner.shape)} in layer '{owner_layer}' (blob {owner_index}){mode}",
+                                      spec.location)
+                layer.blobs[index] = owner
+                continue
+            lr_mult = spec.lr_mult if spec is not None else 1.0
+            decay_mult = spec.decay_mult if spec is not None else 1.0
+            self._param_infos.append(ParamInfo(layer.spec.name, index, blob, lr_mult, decay_mult))
+            if name:
+                shared[name] = (layer.spec.name, index, blob)
+
+    # --- running --------------------------------------------------------------------------------------------
+
+    @property
+    def params(self) -> dict[str, list[nn.Parameter]]:
+        """Layer name -> its Caffe blobs, for the layers that have any."""
+        return {name: list(layer.blobs) for name, layer in zip(self.layer_names, self.layers) if len(layer.blobs)}
+
+    def learnable_params(self) -> list[ParamInfo]:
+        """The parameters the solver updates (shared ones once, with their owner's multipliers)."""
+        return list(self._param_infos)
+
+    def layer(self, name: str) -> Layer:
+        try:
+            return self.layers[self.layer_names.index(name)]
+        except ValueError:
+            raise KeyError(f"net {self.name!r} has no layer {name!r}") from None
+
+    def forward(self, **feeds: torch.Tensor) -> dict[str, torch.Tensor]:
+        missing = [name for name in self.fed_blobs if name not in feeds]
+        unknown = [name for name in feeds if name not in self.fed_blobs]
+        if missing or unknown:
+            problems = (f"; missing {missing}" if missing else "") + (f"; unknown {unknown}" if unknown else "")
+            raise ValueError(f"net {self.name!r}: feed exactly the blobs {sorted(self.fed_blobs)}{problems}")
+        for name, shape in self.fed_blobs.items():
+            if tuple(feeds[name].shape) != shape:
+                raise ValueError(f"net {self.name!r}: blob '{name}' is declared {list(shape)}, fed "
+                                 f"{list(feeds[name].shape)}")
+        blobs: dict[str, torch.Tensor] = dict(feeds)
+        for layer in self.layers:
+            spec = layer.spec
+            if layer.feeds_tops:
+                continue
+            outputs = layer(*[blobs[b] for b in spec.bottoms])
+            for top, value in zip(spec.tops, outputs):
+                blobs[top] = value
+        self.blobs = blobs
+        return {name: blobs[name] for name in self.outputs}
+
+    def loss(self, outputs: Mapping[str, torch.Tensor] | None = None) -> torch.Tensor:
+        """The objective: Σ loss_weight · Σ top over the weighted tops of the last forward."""
+        blobs = self.blobs if outputs is None else outputs
+        terms = [weight * blobs[name].sum() for name, weight in self.loss_weights.items()]
+        if not terms:
+            raise ValueError(f"net {self.name!r} has no loss (no top with a loss weight)")
+        return torch.stack(terms).sum()

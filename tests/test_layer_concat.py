@@ -1,0 +1,132 @@
+"""Concat: Caffe golden case, axis / legacy concat_dim, single bottom, errors, gradient checks."""
+from __future__ import annotations
+
+import pytest
+import torch
+from golden import check_single_layer_case, layer_cases_of
+
+import msfnet_caffe.layers.concat_slice  # noqa: F401  (registers Concat)
+from msfnet_caffe.layers.base import LayerError
+from msfnet_caffe.layers.registry import build_layer
+from msfnet_caffe.proto import SchemaError, parse
+from msfnet_caffe.testing import GradientChecker
+
+
+def layer_text(type_name, bottoms=("data",), tops=("out",), body="", name="l"):
+    """A ``layer { ... }`` block; ``body`` is pasted in before the closing brace."""
+    lines = [f'  name: "{name}"', f'  type: "{type_name}"']
+    lines += [f'  bottom: "{b}"' for b in bottoms] + [f'  top: "{t}"' for t in tops]
+    return "layer {\n" + "\n".join(lines) + "\n" + body + "}\n"
+
+
+def build(text):
+    return build_layer(parse(text, "net.prototxt")["layer"])
+
+
+def make(text, *bottom_shapes):
+    layer = build(text)
+    return layer, layer.setup([tuple(s) for s in bottom_shapes])
+
+
+def where(text, needle):
+    """``net.prototxt:line:column`` of the first occurrence of ``needle`` in ``text``."""
+    before = text[:text.index(needle)]
+    return f"net.prototxt:{before.count(chr(10)) + 1}:{len(before) - before.rfind(chr(10))}"
+
+
+LAYER_AT = "net.prototxt:1:7"  # where every layer_text() message starts
+
+
+CASES = layer_cases_of("Concat")
+
+
+def concat(body, *shapes):
+    names = tuple("abcdef"[:len(shapes)])
+    return make(layer_text("Concat", bottoms=names, body=body), *shapes)
+
+
+def test_golden_cases_exist():
+    assert "concat_axis1" in {c.name for c in CASES}
+
+
+@pytest.mark.parametrize("case", CASES, ids=lambda c: c.name)
+def test_golden(case):
+    check_single_layer_case(case)
+
+
+@pytest.mark.parametrize("body, axis", [("", 1), ("  concat_param { axis: 2 }\n", 2),
+                                        ("  concat_param { axis: -2 }\n", 2),
+                                        ("  concat_param { concat_dim: 2 }\n", 2),
+                                        ("  concat_param { concat_dim: 0 }\n", 0)])
+def test_axis_and_legacy_concat_dim(body, axis):
+    shapes = []
+    for extent in (1, 3, 2):
+        shape = [2, 2, 2, 2]
+        shape[axis] = extent
+        shapes.append(tuple(shape))
+    layer, tops = concat(body, *shapes)
+    expected_top = [2, 2, 2, 2]
+    expected_top[axis] = 6
+    assert tops == [tuple(expected_top)]
+    xs = [torch.randn(s, requires_grad=True) for s in shapes]
+    (y,) = layer(*xs)
+    assert torch.equal(y, torch.cat(xs, dim=axis))
+    diff = torch.randn(y.shape)
+    grads = torch.autograd.grad(y, xs, diff)
+    for g, part in zip(grads, torch.split(diff, [1, 3, 2], dim=axis)):
+        assert torch.equal(g, part)
+
+
+def test_single_bottom_passes_through():
+    layer, tops = concat("", (2, 3))
+    assert tops == [(2, 3)]
+    x = torch.randn(2, 3)
+    assert torch.equal(layer(x)[0], x)
+
+
+def test_shape_mismatch():
+    layer = build(layer_text("Concat", bottoms=("a", "b")))
+    with pytest.raises(LayerError, match="same shape, except at concat axis 1") as info:
+        layer.setup([(2, 3, 4), (2, 5, 5)])
+    assert str(info.value).startswith(LAYER_AT + ": layer 'l' (Concat)") and "'b'" in str(info.value)
+    with pytest.raises(LayerError, match="same number of axes"):
+        layer.setup([(2, 3, 4), (2, 3)])
+
+
+def test_axis_errors():
+    text = layer_text("Concat", bottoms=("a", "b"), body="  concat_param {\n    concat_dim: 3\n  }\n")
+    with pytest.raises(LayerError, match="concat_dim 3 out of range") as info:
+        make(text, (2, 3, 4), (2, 3, 4))
+    assert str(info.value).startswith(where(text, "concat_dim"))
+    text = layer_text("Concat", bottoms=("a", "b"), body="  concat_param {\n    axis: 1\n    concat_dim: 1\n  }\n")
+    with pytest.raises(LayerError, match="not both") as info:
+        build(text)
+    assert str(info.value).startswith(where(text, "concat_dim"))
+    text = layer_text("Concat", bottoms=("a", "b"), body="  concat_param {\n    axis: -4\n  }\n")
+    with pytest.raises(LayerError, match="axis -4 out of range") as info:
+        make(text, (2, 3, 4), (2, 3, 4))
+    assert str(info.value).startswith(where(text, "axis"))
+    text = layer_text("Concat", bottoms=("a", "b"), body="  concat_param {\n    concat_dim: -1\n  }\n")
+    with pytest.raises(SchemaError, match="uint32") as info:
+        build(text)
+    assert str(info.value).startswith(where(text, "concat_dim"))
+
+
+def test_arity():
+    with pytest.raises(LayerError, match="at least 1 bottom") as info:
+        build(layer_text("Concat", bottoms=())).setup([])
+    assert str(info.value).startswith(LAYER_AT)
+
+
+def test_gradcheck_float64():
+    layer, _ = concat("  concat_param { axis: 2 }\n", (2, 3, 1), (2, 3, 2))
+    xs = (torch.randn(2, 3, 1, dtype=torch.float64, requires_grad=True),
+          torch.randn(2, 3, 2, dtype=torch.float64, requires_grad=True))
+    assert torch.autograd.gradcheck(lambda *b: layer(*b)[0], xs)
+
+
+def test_caffe_gradient_checker():
+    # Caffe's ConcatLayerTest TestGradientChannels: GradientChecker(1e-2, 1e-2), CheckGradient.
+    layer, _ = concat("", (2, 3, 2, 3), (2, 5, 2, 3))
+    xs = [torch.randn(2, 3, 2, 3), torch.randn(2, 5, 2, 3)]
+    GradientChecker(1e-2, 1e-2).check_gradient(lambda b: layer(*b), xs)

@@ -1,0 +1,114 @@
+"""Deconvolution against real Caffe's golden cases, plus its shape rule, blob layout, errors and gradients."""
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+from golden import check_single_layer_case, layer_cases_of
+
+import msfnet_caffe.layers.convolution  # noqa: F401  (registers Convolution and Deconvolution)
+from msfnet_caffe.layers.base import LayerError
+from msfnet_caffe.layers.convolution import Deconvolution
+from msfnet_caffe.layers.registry import build_layer, layer_class
+from msfnet_caffe.proto import SchemaError, parse
+from msfnet_caffe.testing import GradientChecker
+
+CASES = layer_cases_of("Deconvolution")
+
+
+def make_layer(body: str, type_name="Deconvolution", bottoms=("data",), tops=("up",)):
+    """One layer whose convolution_param starts on line 2 of net.prototxt (its body on line 3)."""
+    text = (f'layer {{ name: "up" type: "{type_name}" ' + " ".join(f'bottom: "{b}"' for b in bottoms) + " "
+            + " ".join(f'top: "{t}"' for t in tops) + "\n  convolution_param {\n" + body + "\n  }\n}\n")
+    return build_layer(parse(text, "net.prototxt").get_all("layer")[0])
+
+
+def test_golden_cases_exist():
+    assert {"deconv_k4s2p1", "deconv_k8s4p2", "deconv_k4s4p0", "deconv_bilinear_group"} <= {c.name for c in CASES}
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
+def test_golden_case(case):
+    check_single_layer_case(case)
+
+
+@pytest.mark.parametrize("size, kernel, stride, pad, dilation", [
+    (5, 4, 2, 1, 1), (6, 8, 4, 2, 1), (3, 4, 4, 0, 1), (4, 3, 1, 1, 1), (4, 3, 2, 0, 2), (1, 1, 1, 0, 1),
+    (7, 5, 3, 2, 1),
+])
+def test_output_size(size, kernel, stride, pad, dilation):
+    layer = make_layer(f"num_output: 3 kernel_size: {kernel} stride: {stride} pad: {pad} dilation: {dilation}")
+    expected = stride * (size - 1) + dilation * (kernel - 1) + 1 - 2 * pad
+    (top,) = layer.setup([(2, 2, size, size)])
+    assert top == (2, 3, expected, expected)
+    assert tuple(layer(torch.randn(2, 2, size, size))[0].shape) == top
+
+
+def test_blob_layout_is_conv_transpose_layout():
+    layer = make_layer("num_output: 6 group: 2 kernel_h: 4 kernel_w: 3 stride: 2")
+    layer.setup([(1, 4, 5, 5)])
+    assert layer_class("Deconvolution", "x", None) is Deconvolution
+    assert [tuple(b.shape) for b in layer.blobs] == [(4, 3, 4, 3), (6,)]
+
+
+def test_forward_matches_conv_transpose2d():
+    layer = make_layer('num_output: 6 group: 3 kernel_size: 3 stride: 2 pad: 1 dilation: 2 '
+                       'weight_filler { type: "gaussian" } bias_filler { type: "gaussian" }')
+    layer.setup([(2, 3, 5, 4)], torch.Generator().manual_seed(1))
+    x = torch.randn(2, 3, 5, 4)
+    expected = F.conv_transpose2d(x, layer.blobs[0], layer.blobs[1], stride=2, padding=1, groups=3, dilation=2)
+    torch.testing.assert_close(layer(x)[0], expected)
+
+
+def test_deconvolution_is_the_adjoint_of_convolution():
+    """Caffe's Deconvolution forward is Convolution's backward: <deconv(x), y> = <x, conv(y)> with the same
+    weight blob (no bias), for the same kernel, stride, pad, dilation and group."""
+    body = ('kernel_size: 3 stride: 2 pad: 1 dilation: 1 group: 2 bias_term: false '
+            'weight_filler { type: "gaussian" }')
+    deconv = make_layer("num_output: 4 " + body)
+    (top,) = deconv.setup([(1, 6, 4, 5)], torch.Generator().manual_seed(2))
+    conv = make_layer("num_output: 6 " + body, type_name="Convolution")
+    assert conv.setup([top]) == [(1, 6, 4, 5)]
+    with torch.no_grad():
+        conv.blobs[0].copy_(deconv.blobs[0])
+    x, y = torch.randn(1, 6, 4, 5, dtype=torch.float64), torch.randn(top, dtype=torch.float64)
+    deconv, conv = deconv.double(), conv.double()
+    torch.testing.assert_close((deconv(x)[0] * y).sum(), (x * conv(y)[0]).sum())
+
+
+def test_bilinear_group_upsampling_is_interpolation():
+    layer = make_layer('num_output: 2 group: 2 bias_term: false kernel_size: 4 stride: 2 pad: 1 '
+                       'weight_filler { type: "bilinear" }')
+    layer.setup([(1, 2, 4, 4)])
+    x = torch.arange(32.0).reshape(1, 2, 4, 4)
+    (y,) = layer(x)
+    # Interior outputs of a x2 bilinear upsampling of a linear ramp are the ramp, resampled.
+    expected = F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=False)
+    torch.testing.assert_close(y[..., 1:-1, 1:-1], expected[..., 1:-1, 1:-1])
+
+
+def test_errors():
+    with pytest.raises(SchemaError, match=r"^net.prototxt:3:\d+: .*no field 'kernelsize'"):
+        make_layer("num_output: 2 kernelsize: 4")
+    layer = make_layer("num_output: 3 kernel_size: 4\n    group: 2")
+    with pytest.raises(LayerError) as info:
+        layer.setup([(1, 4, 5, 5)])
+    assert str(info.value).startswith("net.prototxt:4:5: layer 'up' (Deconvolution): num_output 3")
+    layer = make_layer("num_output: 3 kernel_size: 2 pad: 1")
+    with pytest.raises(LayerError, match="not positive"):
+        layer.setup([(1, 4, 1, 5)])
+    layer = make_layer("num_output: 3")
+    with pytest.raises(LayerError) as info:
+        layer.setup([(1, 4, 1, 5)])
+    assert info.value.location.line == 2 and "kernel_size" in info.value.reason
+
+
+def test_gradients_float64():
+    layer = make_layer('num_output: 4 group: 2 kernel_size: 3 stride: 2 pad: 1 '
+                       'weight_filler { type: "gaussian" std: 0.5 } bias_filler { type: "gaussian" }')
+    layer.setup([(2, 2, 3, 4)], torch.Generator().manual_seed(5))
+    layer = layer.double()
+    x = torch.randn(2, 2, 3, 4, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda x: layer(x)[0], (x,))
+    result = GradientChecker(1e-2, 1e-3).check_gradient(lambda b: layer(*b), [x.detach()], list(layer.blobs))
+    assert result.num_checked == x.numel() + sum(b.numel() for b in layer.blobs)

@@ -1,0 +1,99 @@
+"""Flatten: Caffe golden case, axis / end_axis, errors, gradient checks."""
+from __future__ import annotations
+
+import pytest
+import torch
+from golden import check_single_layer_case, layer_cases_of
+
+import msfnet_caffe.layers.shape_layers  # noqa: F401  (registers Flatten)
+from msfnet_caffe.layers.base import LayerError
+from msfnet_caffe.layers.registry import build_layer
+from msfnet_caffe.proto import SchemaError, parse
+from msfnet_caffe.testing import GradientChecker
+
+
+def layer_text(type_name, bottoms=("data",), tops=("out",), body="", name="l"):
+    """A ``layer { ... }`` block; ``body`` is pasted in before the closing brace."""
+    lines = [f'  name: "{name}"', f'  type: "{type_name}"']
+    lines += [f'  bottom: "{b}"' for b in bottoms] + [f'  top: "{t}"' for t in tops]
+    return "layer {\n" + "\n".join(lines) + "\n" + body + "}\n"
+
+
+def build(text):
+    return build_layer(parse(text, "net.prototxt")["layer"])
+
+
+def make(text, *bottom_shapes):
+    layer = build(text)
+    return layer, layer.setup([tuple(s) for s in bottom_shapes])
+
+
+def where(text, needle):
+    """``net.prototxt:line:column`` of the first occurrence of ``needle`` in ``text``."""
+    before = text[:text.index(needle)]
+    return f"net.prototxt:{before.count(chr(10)) + 1}:{len(before) - before.rfind(chr(10))}"
+
+
+LAYER_AT = "net.prototxt:1:7"  # where every layer_text() message starts
+
+
+CASES = layer_cases_of("Flatten")
+
+
+def test_golden_cases_exist():
+    assert "flatten" in {c.name for c in CASES}
+
+
+@pytest.mark.parametrize("case", CASES, ids=lambda c: c.name)
+def test_golden(case):
+    check_single_layer_case(case)
+
+
+@pytest.mark.parametrize("body, top", [
+    ("", (2, 60)),
+    ("  flatten_param { axis: 0 }\n", (120,)),
+    ("  flatten_param { axis: 2 }\n", (2, 3, 20)),
+    ("  flatten_param { axis: 1 end_axis: 2 }\n", (2, 12, 5)),
+    ("  flatten_param { axis: -3 end_axis: -2 }\n", (2, 12, 5)),
+    ("  flatten_param { axis: 2 end_axis: 2 }\n", (2, 3, 4, 5)),
+])
+def test_shapes(body, top):
+    layer, tops = make(layer_text("Flatten", body=body), (2, 3, 4, 5))
+    assert tops == [top]
+    x = torch.randn(2, 3, 4, 5)
+    (y,) = layer(x)
+    assert y.shape == top and torch.equal(y.flatten(), x.flatten())
+
+
+def test_errors():
+    text = layer_text("Flatten", body="  flatten_param {\n    axis: 2\n    end_axis: 1\n  }\n")
+    with pytest.raises(LayerError, match="comes before") as info:
+        make(text, (2, 3, 4, 5))
+    assert str(info.value).startswith(where(text, "end_axis") + ": layer 'l' (Flatten)")
+    text = layer_text("Flatten", body="  flatten_param {\n    axis: 4\n  }\n")
+    with pytest.raises(LayerError, match="axis 4 out of range") as info:
+        make(text, (2, 3, 4, 5))
+    assert str(info.value).startswith(where(text, "axis"))
+    with pytest.raises(LayerError, match="does not allow in-place") as info:
+        make(layer_text("Flatten", bottoms=("x",), tops=("x",)), (2, 3))
+    assert str(info.value).startswith(LAYER_AT)
+    with pytest.raises(LayerError, match="exactly 1 bottom") as info:
+        build(layer_text("Flatten", bottoms=("a", "b"))).setup([(1,), (1,)])
+    assert str(info.value).startswith(LAYER_AT)
+    text = layer_text("Flatten", body="  flatten_param { end: 1 }\n")
+    with pytest.raises(SchemaError, match="FlattenParameter has no field 'end'") as info:
+        build(text)
+    assert str(info.value).startswith(where(text, "end"))
+
+
+def test_gradcheck_float64():
+    layer, _ = make(layer_text("Flatten"), (2, 3, 2))
+    x = torch.randn(2, 3, 2, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda t: layer(t)[0], (x,))
+
+
+def test_caffe_gradient_checker():
+    # Caffe's FlattenLayerTest TestGradient: GradientChecker(1e-2, 1e-2), CheckGradientEltwise.
+    layer, _ = make(layer_text("Flatten"), (2, 3, 4, 5))
+    x = torch.randn(2, 3, 4, 5, generator=torch.Generator().manual_seed(1701))
+    GradientChecker(1e-2, 1e-2).check_gradient_eltwise(lambda b: layer(*b), [x])

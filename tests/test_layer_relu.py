@@ -1,0 +1,104 @@
+"""ReLU: Caffe golden cases, the gradient at exactly 0, errors, gradient checks."""
+from __future__ import annotations
+
+import pytest
+import torch
+from golden import check_single_layer_case, layer_cases_of
+
+import msfnet_caffe.layers.activations  # noqa: F401  (registers ReLU)
+from msfnet_caffe.layers.base import LayerError
+from msfnet_caffe.layers.registry import build_layer
+from msfnet_caffe.proto import SchemaError, parse
+from msfnet_caffe.testing import GradientChecker
+
+
+def layer_text(type_name, bottoms=("data",), tops=("out",), body="", name="l"):
+    """A ``layer { ... }`` block; ``body`` is pasted in before the closing brace."""
+    lines = [f'  name: "{name}"', f'  type: "{type_name}"']
+    lines += [f'  bottom: "{b}"' for b in bottoms] + [f'  top: "{t}"' for t in tops]
+    return "layer {\n" + "\n".join(lines) + "\n" + body + "}\n"
+
+
+def build(text):
+    return build_layer(parse(text, "net.prototxt")["layer"])
+
+
+def make(text, *bottom_shapes):
+    layer = build(text)
+    return layer, layer.setup([tuple(s) for s in bottom_shapes])
+
+
+def where(text, needle):
+    """``net.prototxt:line:column`` of the first occurrence of ``needle`` in ``text``."""
+    before = text[:text.index(needle)]
+    return f"net.prototxt:{before.count(chr(10)) + 1}:{len(before) - before.rfind(chr(10))}"
+
+
+LAYER_AT = "net.prototxt:1:7"  # where every layer_text() message starts
+
+
+CASES = layer_cases_of("ReLU")
+
+
+def test_golden_cases_exist():
+    assert {c.name for c in CASES} >= {"relu_slope0", "relu_slope0p1"}
+
+
+@pytest.mark.parametrize("case", CASES, ids=lambda c: c.name)
+def test_golden(case):
+    check_single_layer_case(case)
+
+
+@pytest.mark.parametrize("slope, expected_grad", [(None, [0.0, 0.0, 0.0, 1.0]), (0.1, [0.1, 0.1, 0.1, 1.0])])
+def test_values_and_gradient_at_zero(slope, expected_grad):
+    body = "" if slope is None else f"  relu_param {{ negative_slope: {slope} }}\n"
+    layer, tops = make(layer_text("ReLU", body=body), (4,))
+    assert tops == [(4,)]
+    x = torch.tensor([-2.0, -0.0, 0.0, 3.0], requires_grad=True)
+    (y,) = layer(x)
+    s = 0.0 if slope is None else float(torch.tensor(slope, dtype=torch.float32))
+    torch.testing.assert_close(y.detach(), torch.tensor([-2.0 * s, 0.0, 0.0, 3.0]))
+    (grad,) = torch.autograd.grad(y, x, torch.full((4,), 2.0))
+    # Caffe: top_diff * ((x > 0) + slope * (x <= 0)): the slope at exactly 0.
+    torch.testing.assert_close(grad, 2.0 * torch.tensor(expected_grad))
+
+
+def test_slope_is_float32_and_engine_accepted():
+    layer, _ = make(layer_text("ReLU", body="  relu_param { negative_slope: 0.1 engine: CUDNN }\n"), (3,))
+    assert layer.params.negative_slope == float(torch.tensor(0.1, dtype=torch.float32))
+
+
+def test_in_place_allowed():
+    _, tops = make(layer_text("ReLU", bottoms=("x",), tops=("x",)), (2, 3))
+    assert tops == [(2, 3)]
+
+
+def test_wrong_number_of_bottoms():
+    layer = build(layer_text("ReLU", bottoms=("a", "b")))
+    with pytest.raises(LayerError, match="exactly 1 bottom") as info:
+        layer.setup([(2,), (2,)])
+    assert str(info.value).startswith(LAYER_AT + ": layer 'l' (ReLU)")
+
+
+def test_unknown_field():
+    text = layer_text("ReLU", body="  relu_param {\n    negativ_slope: 0.1\n  }\n")
+    with pytest.raises(SchemaError, match="ReLUParameter has no field 'negativ_slope'") as info:
+        build(text)
+    assert str(info.value).startswith(where(text, "negativ_slope"))
+
+
+def test_gradcheck_float64():
+    layer, _ = make(layer_text("ReLU", body="  relu_param { negative_slope: 0.3 }\n"), (2, 3, 4))
+    x = torch.randn(2, 3, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    x = torch.where(x.abs() < 1e-3, torch.full_like(x, 0.5), x).requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda t: layer(t)[0], (x,))
+
+
+@pytest.mark.parametrize("slope", [0.0, 0.01])
+def test_caffe_gradient_checker(slope):
+    layer, _ = make(layer_text("ReLU", body=f"  relu_param {{ negative_slope: {slope} }}\n"), (2, 3, 4, 5))
+    x = torch.randn(2, 3, 4, 5, generator=torch.Generator().manual_seed(1701))
+    # Caffe's test_neuron_layer: GradientChecker(1e-2, 1e-3, 1701, 0., 0.01), CheckGradientEltwise.
+    checker = GradientChecker(1e-2, 1e-3, 1701, kink=0.0, kink_range=0.01)
+    result = checker.check_gradient_eltwise(lambda b: layer(*b), [x])
+    assert result.num_checked > 0

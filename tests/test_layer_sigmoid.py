@@ -1,0 +1,93 @@
+"""Sigmoid: Caffe golden case, Caffe's double-precision formula, errors, gradient checks."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from golden import check_single_layer_case, layer_cases_of
+
+import msfnet_caffe.layers.activations  # noqa: F401  (registers Sigmoid)
+from msfnet_caffe.layers.base import LayerError
+from msfnet_caffe.layers.registry import build_layer
+from msfnet_caffe.proto import SchemaError, parse
+from msfnet_caffe.testing import GradientChecker
+
+
+def layer_text(type_name, bottoms=("data",), tops=("out",), body="", name="l"):
+    """A ``layer { ... }`` block; ``body`` is pasted in before the closing brace."""
+    lines = [f'  name: "{name}"', f'  type: "{type_name}"']
+    lines += [f'  bottom: "{b}"' for b in bottoms] + [f'  top: "{t}"' for t in tops]
+    return "layer {\n" + "\n".join(lines) + "\n" + body + "}\n"
+
+
+def build(text):
+    return build_layer(parse(text, "net.prototxt")["layer"])
+
+
+def make(text, *bottom_shapes):
+    layer = build(text)
+    return layer, layer.setup([tuple(s) for s in bottom_shapes])
+
+
+def where(text, needle):
+    """``net.prototxt:line:column`` of the first occurrence of ``needle`` in ``text``."""
+    before = text[:text.index(needle)]
+    return f"net.prototxt:{before.count(chr(10)) + 1}:{len(before) - before.rfind(chr(10))}"
+
+
+LAYER_AT = "net.prototxt:1:7"  # where every layer_text() message starts
+
+
+CASES = layer_cases_of("Sigmoid")
+
+
+def test_golden_cases_exist():
+    assert "sigmoid" in {c.name for c in CASES}
+
+
+@pytest.mark.parametrize("case", CASES, ids=lambda c: c.name)
+def test_golden(case):
+    check_single_layer_case(case)
+
+
+def test_values_match_caffe_formula_bitwise():
+    layer, tops = make(layer_text("Sigmoid"), (5, 7))
+    assert tops == [(5, 7)]
+    x = torch.randn(5, 7, generator=torch.Generator().manual_seed(3)) * 4
+    (y,) = layer(x)
+    # BVLC: 0.5 * tanh(0.5 * x) + 0.5 in double, stored as float.
+    expected = (0.5 * np.tanh(0.5 * x.numpy().astype(np.float64)) + 0.5).astype(np.float32)
+    assert y.dtype == torch.float32
+    assert np.array_equal(y.numpy(), expected)
+    x = torch.tensor([0.0, 2.0], requires_grad=True)
+    (y,) = layer(x)
+    (grad,) = torch.autograd.grad(y.sum(), x)
+    s = 1 / (1 + np.exp(-2.0))
+    torch.testing.assert_close(grad, torch.tensor([0.25, s * (1 - s)], dtype=torch.float32))
+
+
+def test_engine_field_and_unknown_field():
+    make(layer_text("Sigmoid", body="  sigmoid_param { engine: CAFFE }\n"), (2,))
+    text = layer_text("Sigmoid", body="  sigmoid_param { slope: 1 }\n")
+    with pytest.raises(SchemaError, match="SigmoidParameter has no field 'slope'") as info:
+        build(text)
+    assert str(info.value).startswith(where(text, "slope"))
+
+
+def test_wrong_number_of_tops():
+    layer = build(layer_text("Sigmoid", tops=("a", "b")))
+    with pytest.raises(LayerError, match="exactly 1 top") as info:
+        layer.setup([(2,)])
+    assert str(info.value).startswith(LAYER_AT)
+
+
+def test_gradcheck_float64():
+    layer, _ = make(layer_text("Sigmoid"), (3, 4))
+    x = torch.randn(3, 4, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda t: layer(t)[0], (x,))
+
+
+def test_caffe_gradient_checker():
+    layer, _ = make(layer_text("Sigmoid"), (2, 3, 4, 5))
+    x = torch.randn(2, 3, 4, 5, generator=torch.Generator().manual_seed(1701))
+    GradientChecker(1e-2, 1e-3, 1701, 0.0, 0.01).check_gradient_eltwise(lambda b: layer(*b), [x])

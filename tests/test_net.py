@@ -1,0 +1,136 @@
+"""The Net against real Caffe's golden cases (every blob, input gradient and parameter gradient), and its
+build-time errors."""
+from __future__ import annotations
+
+import re
+
+import pytest
+import torch
+from golden import all_cases
+
+import msfnet_caffe.layers  # noqa: F401  (registers the layer types)
+from msfnet_caffe.layers.base import LayerError
+from msfnet_caffe.layers.registry import registered_types
+from msfnet_caffe.net import Net, NetError
+from msfnet_caffe.proto import SchemaError
+
+LAYER_CASES = [case for case in all_cases() if case.kind == "layer"]
+
+
+def load_weights(net: Net, case) -> None:
+    weights = case.weights()
+    with torch.no_grad():
+        for name, blobs in net.params.items():
+            assert len(blobs) == len(weights[name]), name
+            for blob, value in zip(blobs, weights[name]):
+                assert tuple(blob.shape) == value.shape, (name, tuple(blob.shape), value.shape)
+                blob.copy_(torch.from_numpy(value))
+
+
+@pytest.mark.parametrize("case", LAYER_CASES, ids=[c.name for c in LAYER_CASES])
+def test_golden_case(case):
+    missing = case.layer_types() - set(registered_types()) - {"Split"}
+    assert not missing, f"layer types not implemented: {missing}"
+    net = Net(case.net, "TEST")
+    split_blobs = set(case.meta["internal_split_blobs"])
+    expected_shapes = {name: tuple(shape) for name, shape in case.meta["blob_shapes"].items()
+                       if name not in split_blobs}
+    assert {name: net.blob_shapes[name] for name in expected_shapes} == expected_shapes
+    assert sorted(net.outputs) == sorted(case.meta["outputs"])
+    load_weights(net, case)
+    z = case.arrays
+    feeds = {name: torch.tensor(z[f"input/{name}"], requires_grad=True) for name in net.fed_blobs}
+    outputs = net(**feeds)
+    forward = case.tolerance("forward")
+    for name in expected_shapes:
+        torch.testing.assert_close(net.blobs[name].detach(), torch.from_numpy(z[f"blob/{name}"]), **forward,
+                                   msg=lambda m, name=name: f"{case.name}: blob '{name}': {m}")
+    objective = sum((outputs[name] * torch.from_numpy(z[f"top_diff/{name}"])).sum() for name in outputs)
+    params = [(layer, i, blob) for layer, blobs in net.params.items() for i, blob in enumerate(blobs)]
+    grads = torch.autograd.grad(objective, list(feeds.values()) + [blob for _, _, blob in params],
+                                allow_unused=True)
+    for (name, feed), grad in zip(feeds.items(), grads):
+        expected = torch.from_numpy(z[f"diff/{name}"])
+        torch.testing.assert_close(torch.zeros_like(expected) if grad is None else grad, expected,
+                                   **case.tolerance("backward"), msg=lambda m, name=name: f"diff of '{name}': {m}")
+    for (layer, i, _), grad in zip(params, grads[len(feeds):]):
+        expected = torch.from_numpy(z[f"param_diff/{layer}/{i}"])
+        torch.testing.assert_close(torch.zeros_like(expected) if grad is None else grad, expected,
+                                   **case.tolerance("param_diff"),
+                                   msg=lambda m, layer=layer, i=i: f"param_diff {layer}/{i}: {m}")
+
+
+NET = """
+name: "tiny"
+layer { name: "data" type: "Input" top: "data" input_param { shape { dim: 2 dim: 3 dim: 8 dim: 8 } } }
+layer { name: "conv" type: "Convolution" bottom: "data" top: "conv"
+        convolution_param { num_output: 4 kernel_size: 3 pad: 1 weight_filler { type: "gaussian" std: 0.1 } } }
+layer { name: "relu" type: "ReLU" bottom: "conv" top: "conv" }
+layer { name: "drop" type: "Dropout" bottom: "conv" top: "drop" include { phase: TRAIN } }
+"""
+
+
+def test_build_shapes_outputs_phase_and_in_place():
+    test_net = Net(NET, "TEST")
+    assert test_net.layer_names == ["data", "conv", "relu"]
+    assert test_net.outputs == ["conv"]
+    assert test_net.blob_shapes["conv"] == (2, 4, 8, 8)
+    train_net = Net(NET, "TRAIN")
+    assert train_net.layer_names[-1] == "drop" and train_net.outputs == ["drop"]
+    out = test_net(data=torch.randn(2, 3, 8, 8))
+    assert set(out) == {"conv"} and (out["conv"] >= 0).all()
+    assert [tuple(p.shape) for p in test_net.params["conv"]] == [(4, 3, 3, 3), (4,)]
+    assert [(p.layer, p.index, p.lr_mult) for p in test_net.learnable_params()] == [("conv", 0, 1.0), ("conv", 1, 1.0)]
+
+
+def test_logs_caffe_shape_lines(caplog):
+    with caplog.at_level("INFO", logger="msfnet_caffe.net"):
+        Net(NET, "TEST")
+    assert "Top shape: 2 4 8 8 (512)" in caplog.text
+
+
+def test_weight_sharing_and_multipliers():
+    text = NET.replace('top: "conv"\n        convolution_param',
+                       'top: "conv"\n        param { name: "w" lr_mult: 2 } param { decay_mult: 0 }\n'
+                       '        convolution_param')
+    text += """layer { name: "conv2" type: "Convolution" bottom: "data" top: "conv2" param { name: "w" }
+                convolution_param { num_output: 4 kernel_size: 3 pad: 1 } }"""
+    net = Net(text, "TEST")
+    assert net.params["conv"][0] is net.params["conv2"][0]
+    assert net.params["conv"][1] is not net.params["conv2"][1]
+    infos = [(p.layer, p.index, p.lr_mult, p.decay_mult) for p in net.learnable_params()]
+    assert infos == [("conv", 0, 2.0, 1.0), ("conv", 1, 1.0, 0.0), ("conv2", 1, 1.0, 1.0)]
+
+
+@pytest.mark.parametrize("change, error, pattern", [
+    (('bottom: "conv" top: "drop"', 'bottom: "nope" top: "drop"'), LayerError,
+     r"<string>:7:38: layer 'drop' \(Dropout\): unknown bottom blob 'nope' \(blobs so far: data, conv\)"),
+    (('type: "ReLU"', 'type: "Relu"'), LayerError, r"unknown layer type 'Relu' \(known types: .*ReLU"),
+    (('kernel_size: 3', 'kernal_size: 3'), SchemaError, r"ConvolutionParameter has no field 'kernal_size'"),
+    (('bottom: "conv" top: "drop"', 'bottom: "conv" top: "data"'), LayerError,
+     r"top blob 'data' is produced by more than one layer"),
+    (('include { phase: TRAIN }', 'include { phase: TRAIN } exclude { phase: TEST }'), LayerError,
+     r"specify either include rules or exclude rules, not both"),
+    (('name: "relu" type: "ReLU"', 'name: "relu" type: "ReLU" loss_weight: 1 loss_weight: 2'), LayerError,
+     r"loss_weight must be given once per top \(1\), got 2"),
+    (('name: "relu" type: "ReLU"', 'name: "conv" type: "ReLU"'), LayerError, r"a layer named 'conv' already exists"),
+    (('name: "relu" type: "ReLU"', 'name: "relu" type: "ReLU" convolution_param { num_output: 1 }'), LayerError,
+     r"sets convolution_param, which ReLU does not read \(read by .*Convolution"),
+])
+def test_build_errors_name_location_layer_and_blob(change, error, pattern):
+    with pytest.raises(error, match=pattern):
+        Net(NET.replace(*change), "TRAIN")
+
+
+def test_net_level_inputs_and_feeding_errors():
+    text = 'name: "n" input: "a" input_dim: 1 input_dim: 2 input_dim: 3 input_dim: 4 ' \
+           'layer { name: "r" type: "ReLU" bottom: "a" top: "b" }'
+    net = Net(text)
+    assert net.fed_blobs == {"a": (1, 2, 3, 4)}
+    assert net(a=-torch.ones(1, 2, 3, 4))["b"].abs().sum() == 0
+    with pytest.raises(ValueError, match=re.escape("feed exactly the blobs ['a']; missing ['a']")):
+        net()
+    with pytest.raises(ValueError, match=re.escape("blob 'a' is declared [1, 2, 3, 4], fed [1, 2, 3]")):
+        net(a=torch.ones(1, 2, 3))
+    with pytest.raises(NetError, match="1 inputs need 4 input_dim values, got 3"):
+        Net('input: "a" input_dim: 1 input_dim: 2 input_dim: 3')
