@@ -1,0 +1,90 @@
+"""The layer registry and the Layer base class's set-up sequence: type lookup, LayerParameter schema,
+arity checks and their errors."""
+from __future__ import annotations
+
+import pytest
+
+import msfnet_caffe.layers  # noqa: F401  (registers the layer types)
+from msfnet_caffe.layers.activations import ReLULayer
+from msfnet_caffe.layers.base import Layer, LayerError
+from msfnet_caffe.layers.registry import build_layer, layer_parameter_schema, register_layer, registered_types
+from msfnet_caffe.proto import Kind, MessageSchema, SchemaError, field, parse
+
+
+def layer(text: str):
+    return build_layer(parse(text, "net.prototxt")["layer"])
+
+
+def test_known_types_and_schema():
+    types = registered_types()
+    for name in ("Convolution", "Deconvolution", "Pooling", "ReLU", "Eltwise", "Concat", "Input", "EuclideanLoss"):
+        assert name in types
+    fields = layer_parameter_schema().fields
+    assert {"name", "type", "bottom", "top", "param", "include", "loss_weight", "convolution_param",
+            "pooling_param", "relu_param", "loss_param"} <= set(fields)
+
+
+def test_build_layer_spec():
+    relu = layer('layer { name: "r" type: "ReLU" bottom: "a" top: "a" relu_param { negative_slope: 0.5 } }')
+    assert isinstance(relu, ReLULayer)
+    assert relu.spec.name == "r" and relu.spec.bottoms == ("a",) and relu.spec.tops == ("a",)
+    assert relu.params.negative_slope == 0.5
+    assert str(relu.spec.location) == "net.prototxt:1:7"
+    defaults = layer('layer { name: "r" type: "ReLU" bottom: "a" top: "b" }')
+    assert defaults.params.negative_slope == 0.0 and not defaults.params.is_set("negative_slope")
+
+
+@pytest.mark.parametrize("text, error, pattern", [
+    ('layer { name: "x" type: "Convolutoin" bottom: "a" top: "b" }', LayerError,
+     r"net.prototxt:1:7: layer 'x' \(Convolutoin\): unknown layer type 'Convolutoin' \(known types: .*Convolution, "),
+    ('layer { name: "x" bottom: "a" top: "b" }', LayerError, r"layer 'x' \(\?\): has no type"),
+    ('layer { type: "ReLU" bottom: "a" top: "b" }', LayerError, r"layer '\?' \(ReLU\): has no name"),
+    ('layer { name: "x" type: "ReLU" bottom: "a" top: "b" pooling_param { pool: MAX } }', LayerError,
+     r"net.prototxt:1:53: layer 'x' \(ReLU\): sets pooling_param, which ReLU does not read \(read by Pooling\)"),
+    ('layer { name: "x" type: "ReLU" bottom: "a" top: "b" transform_param { scale: 1 } }', SchemaError,
+     r"LayerParameter has no field 'transform_param'"),
+    ('layer { name: "x" type: "ReLU" bottom: "a" top: "b" relu_param { slope: 1 } }', SchemaError,
+     r"net.prototxt:1:66: ReLUParameter has no field 'slope'"),
+])
+def test_build_errors(text, error, pattern):
+    with pytest.raises(error, match=pattern):
+        layer(text)
+
+
+def test_arity_is_checked_at_setup():
+    relu = layer('layer { name: "x" type: "ReLU" bottom: "a" bottom: "b" top: "c" }')
+    with pytest.raises(LayerError, match=r"layer 'x' \(ReLU\): takes exactly 1 bottom blob, got 2"):
+        relu.setup([(1, 2), (1, 2)])
+    concat = layer('layer { name: "c" type: "Concat" top: "c" }')
+    with pytest.raises(LayerError, match=r"takes at least 1 bottom blob, got 0"):
+        concat.setup([])
+
+
+def test_registration_rules():
+    class Duplicate(Layer):
+        type_name = "ReLU"
+
+    with pytest.raises(TypeError, match="registered twice"):
+        register_layer(Duplicate)
+
+    class Nameless(Layer):
+        pass
+
+    with pytest.raises(TypeError, match="has no type_name"):
+        register_layer(Nameless)
+
+    class HalfDeclared(Layer):
+        type_name = "HalfDeclaredForTest"
+        param_field = "half_param"
+
+    with pytest.raises(TypeError, match="param_field and param_schema go together"):
+        register_layer(HalfDeclared)
+
+    class OtherSchema(Layer):
+        type_name = "OtherSchemaForTest"
+        param_field = "relu_param"
+        param_schema = MessageSchema("ReLUParameter", field("negative_slope", Kind.FLOAT, 0.0))
+
+    with pytest.raises(TypeError, match="read relu_param with different schemas"):
+        register_layer(OtherSchema)
+    assert "HalfDeclaredForTest" not in registered_types() and "OtherSchemaForTest" not in registered_types()
