@@ -41,5 +41,6 @@ setup(
         )
     ],
     cmdclass={"build_ext": BuildExtension.with_options(use_ninja=True)},
+    entry_points={"console_scripts": ["msfnet-caffe = msfnet_caffe.cli:main"]},
     zip_safe=False,
 )

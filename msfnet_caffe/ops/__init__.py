@@ -6,7 +6,6 @@ formulas and the pure-PyTorch references as CUDA kernels.
 """
 from . import _library, correlation, warp
 from .correlation import correlation1d
-from .warp import disparity_warp
 from .reference import (
     correlation1d_backward_reference,
     correlation1d_reference,
@@ -14,6 +13,7 @@ from .reference import (
     disparity_warp_reference,
 )
 from .shapes import Correlation1dGeometry, CorrelationType
+from .warp import disparity_warp
 
 _library.load_library()
 correlation.register()

@@ -1,0 +1,7 @@
+"""``python -m msfnet_caffe ...``: the ``msfnet-caffe`` command line (:mod:`msfnet_caffe.cli`)."""
+import sys
+
+from msfnet_caffe.cli import main
+
+if __name__ == "__main__":
+    sys.exit(main())

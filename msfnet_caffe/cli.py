@@ -1,0 +1,144 @@
+"""The ``msfnet-caffe`` command line (also ``python -m msfnet_caffe``).
+
+``msfnet-caffe net --model NET.prototxt [--phase TRAIN|TEST] [--weights W.caffemodel] [-v]`` builds the net
+(Caffe's include / exclude rules select the layers of the phase, TEST by default), loads the weights if given
+(Caffe's ``CopyTrainedLayersFrom``, see :mod:`msfnet_caffe.net_io`) and prints every layer in execution order::
+
+    conv (Convolution): data -> conv
+        Top shape: 2 6 9 11 (1188)
+        Parameters: 222  FLOPs: 85536
+
+then ``Total parameters: ...`` and ``Total FLOPs: ...``. Shapes are Caffe's (N C H W) with their count, as
+Caffe's log prints them. A layer's parameter count is the number of values in its blobs; the total counts a
+shared parameter once.
+
+Forward FLOPs (:func:`layer_flops`), one multiply-add counted as 2, biases and padding ignored:
+
+- Convolution: ``2 · top_count · (C_in / group) · prod(kernel)`` summed over its tops;
+- Deconvolution: ``2 · bottom_count · (num_output / group) · prod(kernel)`` summed over its bottoms;
+- Correlation1D: ``2 · top_count · C`` with C the channels of the first bottom;
+- elementwise layers (:data:`ELEMENTWISE`: ReLU, Sigmoid, TanH, AbsVal, Power, Eltwise, Scale, Dropout, ...):
+  the element count of their tops;
+- every other layer (Input, Pooling, Concat, Slice, Crop, Reshape, Flatten, Split, losses, ...): 0.
+
+A file that cannot be used (missing, prototxt syntax or schema error, layer error, unreadable or unfitting
+weights) prints one line ``msfnet-caffe: error: ...`` to stderr, without a traceback, and returns 1; usage
+errors exit with argparse's code 2. ``-v`` shows the net's INFO log (Caffe's setup lines) on stderr.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from msfnet_caffe.layers.base import shape_str
+
+__all__ = ["ELEMENTWISE", "layer_flops", "main"]
+
+PROG = "msfnet-caffe"
+
+ELEMENTWISE = frozenset({"AbsVal", "BNLL", "Bias", "Dropout", "ELU", "Eltwise", "Exp", "Log", "PReLU", "Power",
+                         "ReLU", "Scale", "Sigmoid", "TanH", "Threshold"})
+
+
+def _count(shape: Sequence[int]) -> int:
+    return math.prod(int(d) for d in shape)
+
+
+def layer_flops(net, index: int) -> int:
+    """Forward FLOPs of the net's layer ``index`` by the rule in the module docstring."""
+    layer = net.layers[index]
+    spec = layer.spec
+    if spec.type == "Convolution":
+        per = (layer.channels // layer.group) * math.prod(layer.kernel)
+        return sum(2 * _count(net.blob_shapes[t]) * per for t in spec.tops)
+    if spec.type == "Deconvolution":
+        per = (layer.num_output // layer.group) * math.prod(layer.kernel)
+        return sum(2 * _count(net.blob_shapes[b]) * per for b in spec.bottoms)
+    if spec.type == "Correlation1D":
+        channels = net.blob_shapes[spec.bottoms[0]][1]
+        return 2 * _count(net.blob_shapes[spec.tops[0]]) * channels
+    if spec.type in ELEMENTWISE:
+        return sum(_count(net.blob_shapes[t]) for t in spec.tops)
+    return 0
+
+
+class _Failure(Exception):
+    """A user-facing error: its text is printed as the one error line."""
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=PROG, description="Caffe-faithful MSFNet tools on PyTorch.")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    net = commands.add_parser("net", help="build a net and print its layers, shapes, parameters and FLOPs",
+                              description="Build a net from prototxt and print every layer with its top shapes, "
+                                          "parameter count and forward FLOPs, then the totals.")
+    net.add_argument("--model", required=True, metavar="NET.prototxt", help="the net definition")
+    net.add_argument("--phase", type=str.upper, choices=["TRAIN", "TEST"], default="TEST",
+                     help="the phase whose include/exclude rules select the layers (default: TEST)")
+    net.add_argument("--weights", metavar="W.caffemodel", help="weights to copy in (by layer name, as Caffe)")
+    net.add_argument("-v", "--verbose", action="store_true", help="log the net's setup (INFO) to stderr")
+    return parser
+
+
+def _require_file(path: str, what: str) -> Path:
+    if not os.path.exists(path):
+        raise _Failure(f"{path}: no such {what} file")
+    if not os.path.isfile(path):
+        raise _Failure(f"{path}: not a file")
+    return Path(path)
+
+
+def _cmd_net(args: argparse.Namespace, out) -> None:
+    from msfnet_caffe.net import Net
+    from msfnet_caffe.net_io import copy_from
+
+    model = _require_file(args.model, "model")
+    weights = _require_file(args.weights, "weights") if args.weights else None
+    net = Net(model, args.phase)
+    if weights is not None:
+        summary = copy_from(net, weights)
+        line = f"Weights: {weights}: copied {len(summary.copied)} layer(s)"
+        if summary.missing:
+            line += f"; not in the file (initialised): {', '.join(summary.missing)}"
+        if summary.ignored:
+            line += f"; ignored {len(summary.ignored)} file layer(s) not in the net"
+        print(line, file=out)
+    print(f"Net '{net.name}' ({net.phase.name}): {len(net.layers)} layers", file=out)
+    total_flops = 0
+    for index, (name, layer) in enumerate(zip(net.layer_names, net.layers)):
+        spec = layer.spec
+        params = sum(p.numel() for p in layer.blobs)
+        flops = layer_flops(net, index)
+        total_flops += flops
+        bottoms = ", ".join(spec.bottoms)
+        print(f"{name} ({spec.type}): {bottoms + ' ' if bottoms else ''}-> {', '.join(spec.tops)}", file=out)
+        for top in spec.tops:
+            print(f"    Top shape: {shape_str(net.blob_shapes[top])}", file=out)
+        print(f"    Parameters: {params}  FLOPs: {flops}", file=out)
+    unique = {id(p): p for layer in net.layers for p in layer.blobs}
+    print(f"Total parameters: {sum(p.numel() for p in unique.values())}", file=out)
+    print(f"Total FLOPs: {total_flops}", file=out)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Runs the command line; returns the exit status (0 success, 1 a file could not be used)."""
+    args = _build_parser().parse_args(argv)
+    if getattr(args, "verbose", False):
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+        root = logging.getLogger("msfnet_caffe")
+        root.addHandler(handler)
+        root.setLevel(logging.INFO)
+    try:
+        if args.command == "net":
+            _cmd_net(args, sys.stdout)
+    except (_Failure, ValueError, OSError) as error:
+        message = " ".join(str(error).split("\n")) or type(error).__name__
+        print(f"{PROG}: error: {message}", file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,119 @@
+"""DispNet's Caffe-fork ``Correlation1D`` layer on the ``msfnet_caffe.ops.correlation1d`` operator.
+
+CorrelationParameter as the fork's caffe.proto declares it::
+
+    optional uint32 pad = 2 [default = 0];
+    optional uint32 kernel_size = 3;          // no default: the layer CHECKs has_kernel_size()
+    optional uint32 max_displacement = 4;     // no default: the layer CHECKs has_max_displacement()
+    optional uint32 stride_1 = 5 [default = 1];
+    optional uint32 stride_2 = 6 [default = 1];
+    optional int32 single_direction = 8 [default = 0];
+    optional bool do_abs = 7 [default = false];
+    optional CorrelationType correlation_type = 15 [default = MULTIPLY];  // MULTIPLY = 0, SUBTRACT = 1
+
+``kernel_size`` and ``max_displacement`` have no default in the fork and its LayerSetUp refuses a layer that
+leaves them out ("Filter kernel_size is not set", "Max displacement is required."); here the schema's zero value
+stands for "unset" and the layer raises a located LayerError at setup, as the fork does.
+
+Only the 1-D correlation (type ``Correlation1D``) is implemented; FlowNet's 2-D ``Correlation`` is not registered.
+"""
+from __future__ import annotations
+
+import torch
+
+from msfnet_caffe.ops import Correlation1dGeometry, CorrelationType, correlation1d
+from msfnet_caffe.proto import Kind, MessageSchema, field
+
+from .base import Layer, Shape, shape_str
+from .registry import register_layer
+
+__all__ = ["CORRELATION_PARAMETER", "Correlation1DLayer"]
+
+CORRELATION_PARAMETER = MessageSchema(
+    "CorrelationParameter",
+    field("pad", Kind.UINT32, 0),
+    field("kernel_size", Kind.UINT32, 0),
+    field("max_displacement", Kind.UINT32, 0),
+    field("stride_1", Kind.UINT32, 1),
+    field("stride_2", Kind.UINT32, 1),
+    field("single_direction", Kind.INT32, 0),
+    field("do_abs", Kind.BOOL, False),
+    field("correlation_type", Kind.ENUM, CorrelationType.MULTIPLY, enum=CorrelationType),
+)
+
+# The parameter an operator check message names -> the CorrelationParameter field to locate the error at.
+_CHECKED_FIELDS = ("kernel_size", "max_displacement", "pad", "stride_1", "stride_2", "single_direction")
+
+
+@register_layer
+class Correlation1DLayer(Layer):
+    """``Correlation1D``: two bottoms f1, f2 of the same shape (N, C, H, W), one top (the cost volume).
+
+    Top shape, with kr = (kernel_size - 1) / 2, border = max_displacement + kr, R = max_displacement / stride_2
+    (integer divisions)::
+
+        (N, single_direction != 0 ? R + 1 : 2 R + 1,
+         ceil((H - 2 kr) / stride_1),
+         ceil((W + 2 pad - 2 border) / stride_1))
+
+    The values and gradients are the operator's (:func:`msfnet_caffe.ops.correlation1d`; see its docstring and
+    :class:`msfnet_caffe.ops.Correlation1dGeometry`). The operator's argument checks run at setup, on meta
+    tensors of the bottom shapes, and come back as LayerErrors located at the offending parameter (or at the
+    layer for shape errors).
+    """
+
+    type_name = "Correlation1D"
+    param_field = "correlation_param"
+    param_schema = CORRELATION_PARAMETER
+    exact_bottoms = 2
+    exact_tops = 1
+
+    def _where(self, name: str):
+        p = self.params
+        return p.location_of(name) if p.is_set(name) else None
+
+    def layer_setup(self, bottom_shapes: list[Shape], generator: torch.Generator | None) -> None:
+        p = self.params
+        if not p.is_set("kernel_size"):
+            raise self.error("correlation_param.kernel_size is not set (the fork requires it)")
+        if not p.is_set("max_displacement"):
+            raise self.error("correlation_param.max_displacement is not set (the fork requires it)")
+
+    def _op_args(self) -> dict:
+        p = self.params
+        return dict(kernel_size=int(p.kernel_size), max_displacement=int(p.max_displacement), pad=int(p.pad),
+                    stride_1=int(p.stride_1), stride_2=int(p.stride_2), single_direction=int(p.single_direction),
+                    correlation_type=CorrelationType(int(p.correlation_type)), do_abs=bool(p.do_abs))
+
+    def top_shapes(self, bottom_shapes: list[Shape]) -> list[Shape]:
+        a, b = (tuple(s) for s in bottom_shapes)
+        names = self.spec.bottoms
+        for name, shape in zip(names, (a, b)):
+            if len(shape) != 4:
+                raise self.error(f"bottom '{name}' must be 4-D (N, C, H, W), got {shape_str(shape)}")
+        if a != b:
+            raise self.error(f"bottoms '{names[0]}' ({shape_str(a)}) and '{names[1]}' ({shape_str(b)}) must have "
+                             f"the same shape")
+        f1 = torch.empty(a, device="meta")
+        f2 = torch.empty(b, device="meta")
+        args = self._op_args()
+        try:
+            g = Correlation1dGeometry.of(f1, f2, args["kernel_size"], args["max_displacement"], args["pad"],
+                                         args["stride_1"], args["stride_2"], args["single_direction"],
+                                         args["correlation_type"], args["do_abs"])
+        except (ValueError, TypeError) as error:
+            message = str(error)
+            location = None
+            for name in _CHECKED_FIELDS:
+                if f": {name} must" in message:
+                    location = self._where(name)
+                    break
+            raise self.error(message, location) from None
+        return [tuple(g.output_shape)]
+
+    def forward(self, f1: torch.Tensor, f2: torch.Tensor) -> tuple[torch.Tensor]:
+        try:
+            out = correlation1d(f1, f2, **self._op_args())
+        except (ValueError, TypeError, RuntimeError) as error:
+            raise self.error(str(error)) from None
+        return (out,)

@@ -1,0 +1,148 @@
+"""Weights I/O of a :class:`~msfnet_caffe.net.Net`: Caffe's ``Net::CopyTrainedLayersFrom`` and
+``Net::ToProto`` + ``WriteProtoToBinaryFile``.
+
+:func:`copy_from` loads a ``.caffemodel`` (a path, bytes or an already read
+:class:`~msfnet_caffe.caffemodel.CaffeModel`) into a net, matching layers by name exactly as Caffe does:
+
+- a layer of the file that the net lacks is ignored (Caffe: ``Ignoring source layer ...``);
+- a net layer that the file lacks keeps its initialisation (logged at INFO; Caffe is silent);
+- for a matched layer the number of blobs must be equal and every blob's shape must be the net's shape
+  (Caffe's ``Blob::ShapeEquals``: a blob stored with the legacy num/channels/height/width is accepted when the
+  net's shape, left-padded with 1s to four axes, equals it, e.g. ``(1, 1, 1, N)`` for ``(N,)``); otherwise a
+  :class:`~msfnet_caffe.caffemodel.CaffeWeightsError` (a ValueError) names the layer, the blob index, the net's
+  shape and the file's shape, and nothing of the net is changed (all checks run before any copy);
+- the file's layers are copied in file order; a name that repeats is copied each time, so its last occurrence
+  wins. A parameter shared by several layers (``param { name: ... }``: one ``nn.Parameter``) is written by each
+  of them, so it ends up holding the blob of the sharing layer that comes *last in the file*, as in Caffe.
+
+Values are converted to the parameter's dtype (the file's float32 ``data`` or float64 ``double_data``).
+
+:func:`save` writes every layer of the net, in net order, with its name, type, bottoms, tops, phase and blobs
+(float32 ``data`` with a ``shape``), atomically through :func:`~msfnet_caffe.caffemodel.write_caffemodel`.
+Caffe's ``Net::CopyTrainedLayersFrom`` (and pycaffe's ``caffe.Net(proto, weights, phase)``) reads only
+those fields, so it loads the file. Unlike Caffe's own ``ToProto`` the layers' other fields
+(``convolution_param`` ...) are not written, and Caffe's automatically inserted Split layers do not exist here.
+"""
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from msfnet_caffe.caffemodel import (
+    PHASE_TEST,
+    PHASE_TRAIN,
+    CaffeLayer,
+    CaffeModel,
+    CaffeWeightsError,
+    _legacy_shape_matches,
+    read_caffemodel,
+    tensor_to_blob,
+    write_caffemodel,
+)
+from msfnet_caffe.layers.base import shape_str
+from msfnet_caffe.layers.common import Phase
+
+__all__ = ["CopySummary", "copy_from", "save"]
+
+log = logging.getLogger("msfnet_caffe.net_io")
+
+
+@dataclass
+class CopySummary:
+    """What :func:`copy_from` did.
+
+    ``copied``: the net layers with blobs whose blobs were copied, in file order (once each, even when the file
+    repeats the name); ``ignored``: the file's layer names the net does not have, in file order (once each);
+    ``missing``: the net layers with blobs that the file does not have (they keep their initialisation), in net
+    order; ``source``: the file the weights came from.
+    """
+
+    copied: list[str] = field(default_factory=list)
+    ignored: list[str] = field(default_factory=list)
+    missing: list[str] = field(default_factory=list)
+    source: str = "<bytes>"
+
+
+def _check_layer(source: str, layer: CaffeLayer, params: list[torch.nn.Parameter]) -> list[np.ndarray]:
+    """The file layer's blobs checked against the net layer's parameters (Caffe's CHECKs), reshaped where the
+    legacy 4-D shape is accepted."""
+    if len(layer.blobs) != len(params):
+        raise CaffeWeightsError(
+            f"{source}: incompatible number of blobs for layer {layer.name!r}: the net has {len(params)}, the "
+            f"weights file has {len(layer.blobs)} (net shapes {[list(p.shape) for p in params]}, file shapes "
+            f"{[list(b.shape) for b in layer.blobs]})")
+    arrays = []
+    for i, (blob, param) in enumerate(zip(layer.blobs, params)):
+        expected = tuple(int(d) for d in param.shape)
+        legacy = i < len(layer.blob_legacy_dims) and layer.blob_legacy_dims[i]
+        if tuple(blob.shape) == expected:
+            arrays.append(blob)
+        elif legacy and _legacy_shape_matches(expected, tuple(blob.shape)):
+            arrays.append(blob.reshape(expected))
+        else:
+            raise CaffeWeightsError(
+                f"{source}: cannot copy blob {i} of layer {layer.name!r}: shape mismatch: the net's shape is "
+                f"{shape_str(expected)}, the weights file's shape is {shape_str(blob.shape)}"
+                f"{' (legacy num/channels/height/width)' if legacy else ''}; to learn this layer's parameters "
+                f"from scratch rather than copying them, rename the layer")
+    return arrays
+
+
+def copy_from(net, path_or_model) -> CopySummary:
+    """Caffe's ``Net::CopyTrainedLayersFrom``: copies the blobs of the file's layers into the net's layers of
+    the same name (see the module docstring for the rules). ``path_or_model``: a path, the file's bytes or a
+    :class:`CaffeModel`. Raises :class:`CaffeModelFormatError` for an unreadable file (and OSError when it
+    cannot be opened), :class:`CaffeWeightsError` for blobs that do not fit the net; the net is left unchanged
+    on any error."""
+    model = path_or_model if isinstance(path_or_model, CaffeModel) else read_caffemodel(
+        os.fspath(path_or_model) if isinstance(path_or_model, os.PathLike) else path_or_model)
+    layers = dict(zip(net.layer_names, net.layers))
+    summary = CopySummary(source=model.source)
+    plan: list[tuple[str, list[torch.nn.Parameter], list[np.ndarray]]] = []
+    for layer in model.layers:
+        target = layers.get(layer.name)
+        if target is None:
+            if layer.name not in summary.ignored:
+                log.info("Ignoring source layer %s", layer.name)
+                summary.ignored.append(layer.name)
+            continue
+        params = list(target.blobs)
+        arrays = _check_layer(model.source, layer, params)
+        log.info("Copying source layer %s", layer.name)
+        plan.append((layer.name, params, arrays))
+    with torch.no_grad():
+        for name, params, arrays in plan:
+            for param, array in zip(params, arrays):
+                param.copy_(torch.from_numpy(np.ascontiguousarray(array)).to(param.dtype))
+            if params and name not in summary.copied:
+                summary.copied.append(name)
+    present = {layer.name for layer in model.layers}
+    for name, layer in layers.items():
+        if len(layer.blobs) and name not in present:
+            log.info("Layer %s is not in %s: it keeps its initialisation", name, model.source)
+            summary.missing.append(name)
+    return summary
+
+
+def to_caffe_layers(net) -> list[CaffeLayer]:
+    """The net's layers as :class:`CaffeLayer` records (what :func:`save` writes): name, type, bottoms, tops,
+    the net's phase and the blobs as float32 arrays, in net order."""
+    phase = PHASE_TRAIN if net.phase == Phase.TRAIN else PHASE_TEST
+    out = []
+    for name, layer in zip(net.layer_names, net.layers):
+        blobs = [tensor_to_blob(p.detach()) for p in layer.blobs]
+        out.append(CaffeLayer(name=name, type=layer.spec.type, bottoms=list(layer.spec.bottoms),
+                              tops=list(layer.spec.tops), blobs=blobs, diffs=[None] * len(blobs), phase=phase,
+                              blob_legacy_dims=[False] * len(blobs)))
+    return out
+
+
+def save(net, path) -> None:
+    """Caffe's ``Net::ToProto`` + ``WriteProtoToBinaryFile``: writes ``path`` (atomically) as a
+    ``.caffemodel`` holding every layer of the net with its blobs as float32 (see :func:`to_caffe_layers`)."""
+    write_caffemodel(path, to_caffe_layers(net), name=net.name or None)
+    log.info("Wrote %d layers to %s", len(net.layers), os.fspath(path))

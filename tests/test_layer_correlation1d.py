@@ -1,0 +1,133 @@
+"""Correlation1D layer: the operator's values and gradients, the shape rule, located errors."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+import msfnet_caffe.layers.correlation  # noqa: F401  (registers Correlation1D)
+from msfnet_caffe.layers.base import LayerError
+from msfnet_caffe.layers.registry import build_layer
+from msfnet_caffe.ops import correlation1d, correlation1d_reference
+from msfnet_caffe.proto import SchemaError, parse
+
+
+def layer_text(type_name, bottoms=("data",), tops=("out",), body="", name="l"):
+    """A ``layer { ... }`` block; ``body`` is pasted in before the closing brace."""
+    lines = [f'  name: "{name}"', f'  type: "{type_name}"']
+    lines += [f'  bottom: "{b}"' for b in bottoms] + [f'  top: "{t}"' for t in tops]
+    return "layer {\n" + "\n".join(lines) + "\n" + body + "}\n"
+
+
+def build(text):
+    return build_layer(parse(text, "net.prototxt")["layer"])
+
+
+def make(text, *bottom_shapes):
+    layer = build(text)
+    return layer, layer.setup([tuple(s) for s in bottom_shapes])
+
+
+def where(text, needle):
+    """``net.prototxt:line:column`` of the first occurrence of ``needle`` in ``text``."""
+    before = text[:text.index(needle)]
+    return f"net.prototxt:{before.count(chr(10)) + 1}:{len(before) - before.rfind(chr(10))}"
+
+
+LAYER_AT = "net.prototxt:1:7"  # where every layer_text() message starts
+
+DISPNET = ("  correlation_param {\n    pad: 40\n    kernel_size: 1\n    max_displacement: 40\n    stride_1: 1\n"
+           "    stride_2: 1\n  }\n")
+
+
+def corr_text(body=DISPNET, bottoms=("a", "b")):
+    return layer_text("Correlation1D", bottoms=bottoms, body=body)
+
+
+def test_dispnet_params_match_operator_and_reference():
+    shape = (2, 3, 4, 12)
+    layer, tops = make(corr_text(), shape, shape)
+    assert tops == [(2, 81, 4, 12)]
+    g = torch.Generator().manual_seed(0)
+    f1 = torch.randn(shape, generator=g, requires_grad=True)
+    f2 = torch.randn(shape, generator=g, requires_grad=True)
+    (out,) = layer(f1, f2)
+    assert tuple(out.shape) == tops[0]
+    op = correlation1d(f1, f2, max_displacement=40, kernel_size=1, pad=40)
+    ref = correlation1d_reference(f1.detach(), f2.detach(), 1, 40, 40, 1, 1, 0, 0, False)
+    torch.testing.assert_close(out, op)
+    torch.testing.assert_close(out.detach(), ref)
+    # out[c, y, x] = mean_ch f1[ch, y, x] f2[ch, y, x + c - 40]
+    c, x = 42, 5
+    expected = (f1[:, :, :, x] * f2[:, :, :, x + c - 40]).mean(dim=1)
+    torch.testing.assert_close(out[:, c, :, x], expected.detach())
+    grad = torch.randn(out.shape, generator=g)
+    g1, g2 = torch.autograd.grad(out, (f1, f2), grad)
+    r1, r2 = torch.autograd.grad(op, (f1, f2), grad)
+    torch.testing.assert_close(g1, r1)
+    torch.testing.assert_close(g2, r2)
+
+
+@pytest.mark.parametrize("body, shape, expected", [
+    ("  correlation_param { kernel_size: 3 max_displacement: 4 pad: 4 stride_1: 2 stride_2: 2 }\n",
+     (1, 2, 9, 20), (1, 5, 4, 9)),
+    ("  correlation_param { kernel_size: 1 max_displacement: 4 single_direction: 1 }\n",
+     (1, 2, 3, 10), (1, 5, 3, 2)),
+    ("  correlation_param { kernel_size: 1 max_displacement: 3 pad: 3 correlation_type: SUBTRACT do_abs: true }\n",
+     (2, 2, 3, 5), (2, 7, 3, 5)),
+])
+def test_shape_rule_and_forward_shape(body, shape, expected):
+    layer, tops = make(corr_text(body), shape, shape)
+    assert tops == [expected]
+    f = torch.randn(shape, dtype=torch.float64)
+    (out,) = layer(f, f.flip(-1))
+    assert tuple(out.shape) == expected
+
+
+def test_gradcheck_float64():
+    body = "  correlation_param { kernel_size: 3 max_displacement: 2 pad: 2 stride_2: 1 }\n"
+    layer, _ = make(corr_text(body), (1, 2, 4, 6), (1, 2, 4, 6))
+    g = torch.Generator().manual_seed(3)
+    f1 = torch.randn(1, 2, 4, 6, dtype=torch.float64, generator=g, requires_grad=True)
+    f2 = torch.randn(1, 2, 4, 6, dtype=torch.float64, generator=g, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda a, b: layer(a, b)[0], (f1, f2))
+
+
+def test_even_kernel_size_is_located():
+    text = corr_text("  correlation_param {\n    kernel_size: 2\n    max_displacement: 4\n  }\n")
+    layer = build(text)
+    with pytest.raises(LayerError, match="kernel_size must be odd") as info:
+        layer.setup([(1, 2, 5, 16), (1, 2, 5, 16)])
+    assert str(info.value).startswith(where(text, "kernel_size: 2") + ": layer 'l' (Correlation1D)")
+
+
+def test_empty_output_is_a_layer_error():
+    layer = build(corr_text("  correlation_param { kernel_size: 1 max_displacement: 10 }\n"))
+    with pytest.raises(LayerError, match="empty output") as info:
+        layer.setup([(1, 2, 5, 16), (1, 2, 5, 16)])
+    assert str(info.value).startswith(LAYER_AT)
+
+
+def test_missing_kernel_size_or_max_displacement():
+    with pytest.raises(LayerError, match="kernel_size is not set"):
+        make(corr_text("  correlation_param { max_displacement: 4 }\n"), (1, 1, 3, 9), (1, 1, 3, 9))
+    with pytest.raises(LayerError, match="max_displacement is not set"):
+        make(corr_text("  correlation_param { kernel_size: 1 }\n"), (1, 1, 3, 9), (1, 1, 3, 9))
+
+
+def test_bottoms_must_match():
+    layer = build(corr_text())
+    with pytest.raises(LayerError, match="same shape"):
+        layer.setup([(1, 2, 4, 8), (1, 3, 4, 8)])
+
+
+def test_wrong_number_of_bottoms():
+    layer = build(corr_text(bottoms=("a",)))
+    with pytest.raises(LayerError, match="exactly 2 bottom") as info:
+        layer.setup([(1, 2, 4, 8)])
+    assert str(info.value).startswith(LAYER_AT + ": layer 'l' (Correlation1D)")
+
+
+def test_unknown_field():
+    text = corr_text("  correlation_param { kernel_size: 1 max_displacment: 4 }\n")
+    with pytest.raises(SchemaError, match="CorrelationParameter has no field 'max_displacment'"):
+        build(text)

@@ -1,0 +1,78 @@
+"""NegReLU: values, the gradient (also at exactly 0), the shared relu_param, errors, gradcheck."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+import msfnet_caffe.layers.activations  # noqa: F401  (registers ReLU, which shares relu_param)
+import msfnet_caffe.layers.neg_relu  # noqa: F401  (registers NegReLU)
+from msfnet_caffe.layers.base import LayerError
+from msfnet_caffe.layers.registry import build_layer
+from msfnet_caffe.proto import parse
+
+
+def layer_text(type_name, bottoms=("data",), tops=("out",), body="", name="l"):
+    """A ``layer { ... }`` block; ``body`` is pasted in before the closing brace."""
+    lines = [f'  name: "{name}"', f'  type: "{type_name}"']
+    lines += [f'  bottom: "{b}"' for b in bottoms] + [f'  top: "{t}"' for t in tops]
+    return "layer {\n" + "\n".join(lines) + "\n" + body + "}\n"
+
+
+def build(text):
+    return build_layer(parse(text, "net.prototxt")["layer"])
+
+
+def make(text, *bottom_shapes):
+    layer = build(text)
+    return layer, layer.setup([tuple(s) for s in bottom_shapes])
+
+
+def where(text, needle):
+    """``net.prototxt:line:column`` of the first occurrence of ``needle`` in ``text``."""
+    before = text[:text.index(needle)]
+    return f"net.prototxt:{before.count(chr(10)) + 1}:{len(before) - before.rfind(chr(10))}"
+
+
+LAYER_AT = "net.prototxt:1:7"  # where every layer_text() message starts
+
+
+@pytest.mark.parametrize("slope", [None, 0.1])
+def test_values_and_gradient(slope):
+    body = "" if slope is None else f"  relu_param {{ negative_slope: {slope} }}\n"
+    layer, tops = make(layer_text("NegReLU", body=body), (4,))
+    assert tops == [(4,)]
+    x = torch.tensor([-2.0, 0.0, 3.0, 0.5], requires_grad=True)
+    (y,) = layer(x)
+    s = 0.0 if slope is None else float(torch.tensor(slope, dtype=torch.float32))
+    torch.testing.assert_close(y.detach(), torch.tensor([-2.0, 0.0, 3.0 * s, 0.5 * s]))
+    (grad,) = torch.autograd.grad(y, x, torch.full((4,), 2.0))
+    torch.testing.assert_close(grad, 2.0 * torch.tensor([1.0, s, s, s]))
+
+
+def test_relu_and_negrelu_share_relu_param():
+    text = layer_text("NegReLU", body="  relu_param { negative_slope: 0.5 engine: CAFFE }\n")
+    layer, _ = make(text, (2, 3))
+    assert layer.params.negative_slope == 0.5
+    relu, _ = make(layer_text("ReLU", body="  relu_param { negative_slope: 0.5 }\n"), (2, 3))
+    x = torch.randn(2, 3)
+    # NegReLU(x) = -ReLU(-x) for the same slope
+    torch.testing.assert_close(layer(x)[0], -relu(-x)[0])
+
+
+def test_in_place_allowed():
+    _, tops = make(layer_text("NegReLU", bottoms=("x",), tops=("x",)), (2, 3))
+    assert tops == [(2, 3)]
+
+
+def test_wrong_number_of_bottoms():
+    layer = build(layer_text("NegReLU", bottoms=("a", "b")))
+    with pytest.raises(LayerError, match="exactly 1 bottom") as info:
+        layer.setup([(2,), (2,)])
+    assert str(info.value).startswith(LAYER_AT + ": layer 'l' (NegReLU)")
+
+
+def test_gradcheck_float64():
+    layer, _ = make(layer_text("NegReLU", body="  relu_param { negative_slope: 0.3 }\n"), (2, 3, 4))
+    x = torch.randn(2, 3, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    x = torch.where(x.abs() < 1e-3, torch.full_like(x, 0.5), x).requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda t: layer(t)[0], (x,))
