@@ -10,7 +10,11 @@
 - blobs that no later layer consumes are the outputs; a loss layer's first top has loss_weight 1 unless the
   prototxt gives ``loss_weight`` (one per top), every other top 0;
 - parameters with the same ``param { name: ... }`` are one shared ``nn.Parameter`` (Caffe shares data and
-  diff, so the gradient is the sum over the uses).
+  diff, so the gradient is the sum over the uses);
+- ``propagate_down: false`` on a bottom stops the gradient there (the bottom is detached for that layer).
+
+Gradients come from autograd wherever they are asked for, so ``force_backward`` is accepted and changes
+nothing; Caffe's inserted Split layers are not needed either (autograd sums a blob's consumers' gradients).
 
 Shape inference runs at build time and logs Caffe's lines (``Top shape: 2 6 9 11 (1188)``). Every error is a
 SchemaError or LayerError that names the file, line and column, and the layer and blob concerned.
@@ -87,7 +91,8 @@ class Net(nn.Module):
     """A Caffe network built from prototxt (a path, prototxt text, or a parsed Message).
 
     ``forward(**feeds)`` takes the fed blobs by name (net inputs and Input layers' tops) and returns the output
-    blobs by name; afterwards ``blobs`` holds every blob of that pass. ``layers`` / ``layer_names`` are in
+    blobs by name; afterwards ``blobs`` holds every blob of that pass (its last value) and ``blob_history`` every
+    value a blob name was bound to, in order (more than one for in-place layers). ``layers`` / ``layer_names`` are in
     execution order, ``params[layer]`` is the layer's list of Caffe blobs (weight, bias) in Caffe's shapes.
     """
 
@@ -110,6 +115,7 @@ class Net(nn.Module):
         self.fed_blobs: dict[str, Shape] = {}
         self.loss_weights: dict[str, float] = {}
         self._param_infos: list[ParamInfo] = []
+        self._detached_bottoms: dict[str, tuple[int, ...]] = {}
         self._declare_net_inputs(net, message.location)
         consumed: set[str] = set()
         shared: dict[str, tuple[str, int, nn.Parameter]] = {}
@@ -191,6 +197,11 @@ class Net(nn.Module):
                 raise layer.error(f"top blob '{top}' is produced by more than one layer (not in place)",
                                   spec.layer.location_of("top"))
             log.info("%s -> %s", spec.name, top)
+        propagate = list(spec.layer.propagate_down)
+        if propagate and len(propagate) != len(spec.bottoms):
+            raise layer.error(f"propagate_down must be given once per bottom ({len(spec.bottoms)}), got "
+                              f"{len(propagate)}", spec.layer.location_of("propagate_down"))
+        self._detached_bottoms[spec.name] = tuple(i for i, flag in enumerate(propagate) if not flag)
         log.info("Setting up %s", spec.name)
         top_shapes = layer.setup([self.blob_shapes[b] for b in spec.bottoms], generator)
         layer.generator = generator
@@ -275,14 +286,19 @@ class Net(nn.Module):
                 raise ValueError(f"net {self.name!r}: blob '{name}' is declared {list(shape)}, fed "
                                  f"{list(feeds[name].shape)}")
         blobs: dict[str, torch.Tensor] = dict(feeds)
+        history: dict[str, list[torch.Tensor]] = {name: [value] for name, value in feeds.items()}
         for layer in self.layers:
             spec = layer.spec
             if layer.feeds_tops:
                 continue
-            outputs = layer(*[blobs[b] for b in spec.bottoms])
+            detached = self._detached_bottoms[spec.name]
+            bottoms = [blobs[b].detach() if i in detached else blobs[b] for i, b in enumerate(spec.bottoms)]
+            outputs = layer(*bottoms)
             for top, value in zip(spec.tops, outputs):
                 blobs[top] = value
+                history.setdefault(top, []).append(value)
         self.blobs = blobs
+        self.blob_history = history
         return {name: blobs[name] for name in self.outputs}
 
     def loss(self, outputs: Mapping[str, torch.Tensor] | None = None) -> torch.Tensor:

@@ -97,11 +97,11 @@ def test_nan_handling():
         x[list(nan_at)] = float("nan")
         return layer(x.expand(1, 1, 2, 9).contiguous())[0][0, 0, 0, 2].item()
 
-    assert math.isnan(at_centre([4]))  # NaN weight 1 of 2: w_nan / w = 1 > 0.5
-    assert math.isnan(at_centre([3, 4]))  # 1.5 of 2: majority NaN
+    assert math.isnan(at_centre([3, 4]))  # NaN weight 1.5 of 2: more than half
     assert at_centre([3]) == pytest.approx((4 + 0.5 * 5) / 1.5)  # NaN weight 0.5 of 2: ignored
-    # the fork's test is w_nan / w_valid > 0.5: exactly half the weight NaN is already NaN
-    assert math.isnan(at_centre([3, 5]))
+    # exactly half the weight NaN is not "more than half": the valid samples' mean
+    assert at_centre([4]) == pytest.approx(4.0)
+    assert at_centre([3, 5]) == pytest.approx(4.0)
     assert at_centre([]) == pytest.approx(4.0)
 
 

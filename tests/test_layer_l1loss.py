@@ -123,10 +123,10 @@ def test_l2_epsilon_and_fully_masked_location():
     torch.testing.assert_close(g0, torch.tensor([[[[6 / math.sqrt(25.5), 0.0]], [[8 / math.sqrt(25.5), 0.0]]]]))
 
 
-def test_l2_plateau_masks_the_gradient_only():
+def test_l2_plateau_zeroes_locations_below_it():
     x = torch.tensor([[[[0.3, 3.0]], [[0.4, 4.0]]]])  # location norms 0.5 and 5
     loss, (g0,) = run("  l1_loss_param { l2_per_location: true plateau: 1 }\n", x)
-    assert loss.item() == pytest.approx(math.sqrt(0.25 + EPS) + math.sqrt(25 + EPS), rel=1e-6)
+    assert loss.item() == pytest.approx(math.sqrt(25 + EPS), rel=1e-6)
     r = math.sqrt(25 + EPS)
     torch.testing.assert_close(g0, torch.tensor([[[[0.0, 6 / r]], [[0.0, 8 / r]]]]))
 

@@ -45,19 +45,25 @@ def test_golden_case(case):
     for name in expected_shapes:
         torch.testing.assert_close(net.blobs[name].detach(), torch.from_numpy(z[f"blob/{name}"]), **forward,
                                    msg=lambda m, name=name: f"{case.name}: blob '{name}': {m}")
+    # Caffe's diff of a blob is the gradient of its first value: for an in-place chain (conv -> in-place
+    # ReLU) the backward of the in-place layer overwrites the diff with its bottom's gradient.
+    first_values = {name: net.blob_history[name][0] for name in expected_shapes}
+    for value in first_values.values():
+        if value.requires_grad and not value.is_leaf:
+            value.retain_grad()
     objective = sum((outputs[name] * torch.from_numpy(z[f"top_diff/{name}"])).sum() for name in outputs)
-    params = [(layer, i, blob) for layer, blobs in net.params.items() for i, blob in enumerate(blobs)]
-    grads = torch.autograd.grad(objective, list(feeds.values()) + [blob for _, _, blob in params],
-                                allow_unused=True)
-    for (name, feed), grad in zip(feeds.items(), grads):
+    objective.backward()
+    for name, value in first_values.items():
         expected = torch.from_numpy(z[f"diff/{name}"])
-        torch.testing.assert_close(torch.zeros_like(expected) if grad is None else grad, expected,
-                                   **case.tolerance("backward"), msg=lambda m, name=name: f"diff of '{name}': {m}")
-    for (layer, i, _), grad in zip(params, grads[len(feeds):]):
-        expected = torch.from_numpy(z[f"param_diff/{layer}/{i}"])
-        torch.testing.assert_close(torch.zeros_like(expected) if grad is None else grad, expected,
-                                   **case.tolerance("param_diff"),
-                                   msg=lambda m, layer=layer, i=i: f"param_diff {layer}/{i}: {m}")
+        got = torch.zeros_like(expected) if value.grad is None else value.grad
+        torch.testing.assert_close(got, expected, **case.tolerance("backward"),
+                                   msg=lambda m, name=name: f"{case.name}: diff of blob '{name}': {m}")
+    for layer, blobs in net.params.items():
+        for i, blob in enumerate(blobs):
+            expected = torch.from_numpy(z[f"param_diff/{layer}/{i}"])
+            got = torch.zeros_like(expected) if blob.grad is None else blob.grad
+            torch.testing.assert_close(got, expected, **case.tolerance("param_diff"),
+                                       msg=lambda m, layer=layer, i=i: f"{case.name}: param_diff {layer}/{i}: {m}")
 
 
 NET = """
@@ -81,6 +87,17 @@ def test_build_shapes_outputs_phase_and_in_place():
     assert set(out) == {"conv"} and (out["conv"] >= 0).all()
     assert [tuple(p.shape) for p in test_net.params["conv"]] == [(4, 3, 3, 3), (4,)]
     assert [(p.layer, p.index, p.lr_mult) for p in test_net.learnable_params()] == [("conv", 0, 1.0), ("conv", 1, 1.0)]
+
+
+def test_propagate_down_stops_the_gradient():
+    text = NET.replace('name: "relu" type: "ReLU" bottom: "conv" top: "conv"',
+                       'name: "relu" type: "ReLU" bottom: "conv" top: "conv" propagate_down: false')
+    net = Net(text, "TEST")
+    data = torch.randn(2, 3, 8, 8, requires_grad=True)
+    assert not net(data=data)["conv"].requires_grad  # nothing upstream of the ReLU gets a gradient
+    assert Net(NET, "TEST")(data=data)["conv"].requires_grad
+    with pytest.raises(LayerError, match=r"propagate_down must be given once per bottom \(1\), got 2"):
+        Net(text.replace("propagate_down: false", "propagate_down: false propagate_down: true"))
 
 
 def test_logs_caffe_shape_lines(caplog):

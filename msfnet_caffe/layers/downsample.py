@@ -66,9 +66,9 @@ class DownsampleLayer(Layer):
     Each top pixel is a tent-weighted mean of bottom 0 around its corner-aligned centre (see
     :func:`tent_weights`; the weight of a sample is the product of its weights along H and W, so the support
     scales with the factor). NaN samples are left out of the mean; with ``w_nan`` the weight of the NaN samples
-    and ``w`` that of the others, the top is NaN when ``w_nan / w > 0.5`` (the fork's test, in which ``w``
-    excludes the NaN weight: NaN once more than a third of the total weight is NaN), or when ``w = 0``, and
-    ``sum(weight * sample) / w`` otherwise. The values are not rescaled (a disparity keeps the bottom's units).
+    and ``w`` that of the others, the top is NaN when more than half of the weight is NaN (``w_nan > w``) or
+    when ``w = 0``, and ``sum(weight * sample) / w`` otherwise (the rule the project's issue specifies; the
+    fork's code may differ by a margin, see docs/architecture.md). The values are not rescaled (a disparity keeps the bottom's units).
 
     Computed separably (two matrix products per map). No backward: the top is detached from autograd.
     """
@@ -118,5 +118,6 @@ class DownsampleLayer(Layer):
                                 valid.to(dtype), (~valid).to(dtype)])
             value, weight, nan_weight = torch.matmul(torch.matmul(wh, maps), ww.transpose(0, 1)).unbind(0)
             nan = torch.full((), float("nan"), dtype=dtype, device=x.device)
-            out = torch.where(nan_weight / weight > 0.5, nan, value / weight)
+            # NaN when more than half of the window's weight is on NaN samples (or none is valid).
+            out = torch.where((nan_weight > weight) | (weight == 0), nan, value / weight)
         return (out,)

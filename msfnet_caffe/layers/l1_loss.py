@@ -5,7 +5,7 @@ L1LossParameter as read here (the fork's caffe.proto)::
     optional bool l2_per_location = 1 [default = false];
     optional bool normalize_by_num_entries = 3 [default = false];
     optional float epsilon = 4 [default = 1e-2];   // smoothing of the per-location L2 norm near 0
-    optional float plateau = 3001 [default = 0];   // errors below it give no loss (L1) / no gradient
+    optional float plateau = 3001 [default = 0];   // errors below it give no loss and no gradient
 
 The fork also declares ``l2_prescale_by_channels`` (old style); it is not read here (setting it is a
 SchemaError), nor is LayerParameter's ``loss_param``.
@@ -53,11 +53,13 @@ class _L1LossFunction(torch.autograd.Function):
             d = torch.where(mask, x, zero)  # KillMasked
             s = (d * d).sum(dim=1, keepdim=True)  # square layer, then the channel-sum convolution
             root = torch.sqrt(s + epsilon)  # Power layer: (epsilon + s) ^ 0.5
-            loss = root.sum() / norm
             factor = d / root
             if plateau > 0:
-                # MaskPlateauValues on the summed squares: only the gradient is masked.
-                factor = torch.where(s < plateau * plateau, zero, factor)
+                # Locations whose error sqrt(s) is below the plateau give no loss and no gradient.
+                below = s < plateau * plateau
+                root = torch.where(below, zero, root)
+                factor = torch.where(below, zero, factor)
+            loss = root.sum() / norm
         else:
             keep = mask
             if plateau > 0:
@@ -89,9 +91,9 @@ class L1LossLayer(Layer):
       ``plateau > 0``: entries with ``|diff| < plateau`` are masked too (no loss, no gradient).
     - ``l2_per_location``: masked entries are set to 0, ``s = sum_c diff^2`` per location and
       ``loss = sum_locations sqrt(s + epsilon) / norm``, gradient ``top_diff * diff / sqrt(s + epsilon) / norm``.
-      A fully masked location still adds ``sqrt(epsilon)``. ``plateau > 0``: locations with
-      ``s < plateau^2`` get zero gradient; their loss is still counted (the fork masks only the gradient of
-      the summed squares there).
+      A fully masked location still adds ``sqrt(epsilon)``. ``plateau > 0``: locations whose error is below
+      it (``s < plateau^2``) give no loss and no gradient, as the project's issue specifies ("plateau zeroes
+      errors below it").
 
     Gradients reach bottom 0 and, negated, bottom 1 (the fork's Eltwise difference), where they require grad.
     The bottoms must agree on ``shape[0]`` and on the count; bottom 1 is read in bottom 0's layout; at most 4 axes
