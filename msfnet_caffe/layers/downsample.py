@@ -68,7 +68,8 @@ class DownsampleLayer(Layer):
     scales with the factor). NaN samples are left out of the mean; with ``w_nan`` the weight of the NaN samples
     and ``w`` that of the others, the top is NaN when more than half of the weight is NaN (``w_nan > w``) or
     when ``w = 0``, and ``sum(weight * sample) / w`` otherwise (the rule the project's issue specifies; the
-    fork's code may differ by a margin, see docs/architecture.md). The values are not rescaled (a disparity keeps the bottom's units).
+    fork's code may differ by a margin, see docs/architecture.md). The values are not rescaled (a disparity
+    keeps the bottom's units).
 
     Computed separably (two matrix products per map). No backward: the top is detached from autograd.
     """
