@@ -14,7 +14,9 @@
 - ``propagate_down: false`` on a bottom stops the gradient there (the bottom is detached for that layer).
 
 Gradients come from autograd wherever they are asked for, so ``force_backward`` is accepted and changes
-nothing; Caffe's inserted Split layers are not needed either (autograd sums a blob's consumers' gradients).
+nothing. Where Caffe would insert a Split layer (a blob value read by several layers), each reader gets its own
+alias of the value, recorded under Caffe's split blob name (``<blob>_<producer>_<top index>_split_<k>``) in
+``blob_history``, so each branch's gradient can be read as in Caffe.
 
 Shape inference runs at build time and logs Caffe's lines (``Top shape: 2 6 9 11 (1188)``). Every error is a
 SchemaError or LayerError that names the file, line and column, and the layer and blob concerned.
@@ -116,6 +118,9 @@ class Net(nn.Module):
         self.loss_weights: dict[str, float] = {}
         self._param_infos: list[ParamInfo] = []
         self._detached_bottoms: dict[str, tuple[int, ...]] = {}
+        # The current value of each blob: (producer layer, top index, readers as (layer index, bottom index)).
+        self._versions: dict[str, tuple[str, int, list[tuple[int, int]]]] = {}
+        self._all_versions: list[tuple[str, str, int, list[tuple[int, int]]]] = []
         self._declare_net_inputs(net, message.location)
         consumed: set[str] = set()
         shared: dict[str, tuple[str, int, nn.Parameter]] = {}
@@ -125,6 +130,12 @@ class Net(nn.Module):
             layer = self._create(layer_params)
             self._connect(layer, generator, consumed, shared)
         self.outputs = [name for name in self.blob_shapes if name not in consumed]
+        # Caffe's InsertSplits naming: the k-th reader of a value read more than once.
+        self._split_names: dict[tuple[int, int], str] = {}
+        for blob, producer, top_index, readers in self._all_versions:
+            if len(readers) > 1:
+                for k, reader in enumerate(readers):
+                    self._split_names[reader] = f"{blob}_{producer}_{top_index}_split_{k}"
         log.info("Network initialization done.")
 
     # --- building -------------------------------------------------------------------------------------------
@@ -163,6 +174,7 @@ class Net(nn.Module):
                 raise NetError(net.location_of("input"), f"input '{name}' is declared twice")
             self.blob_shapes[name] = shape
             self.fed_blobs[name] = shape
+            self._new_version(name, "input", names.index(name))
             log.info("Input %s: %s", name, shape_str(shape))
 
     def _included(self, layer: Params) -> bool:
@@ -206,9 +218,12 @@ class Net(nn.Module):
         top_shapes = layer.setup([self.blob_shapes[b] for b in spec.bottoms], generator)
         layer.generator = generator
         consumed.update(spec.bottoms)
+        for index, bottom in enumerate(spec.bottoms):
+            self._versions[bottom][2].append((len(self.layers), index))
         weights = self._loss_weights(layer)
-        for top, shape, weight in zip(spec.tops, top_shapes, weights):
+        for index, (top, shape, weight) in enumerate(zip(spec.tops, top_shapes, weights)):
             self.blob_shapes[top] = shape
+            self._new_version(top, spec.name, index)
             consumed.discard(top)  # an in-place top is a new value of the blob: an output unless consumed later
             log.info("Top shape: %s", shape_str(shape))
             if weight:
@@ -220,6 +235,11 @@ class Net(nn.Module):
         self._share_params(layer, shared)
         self.layers.append(layer)
         self.layer_names.append(spec.name)
+
+    def _new_version(self, blob: str, producer: str, top_index: int) -> None:
+        version = (producer, top_index, [])
+        self._versions[blob] = version
+        self._all_versions.append((blob, *version))
 
     @staticmethod
     def _loss_weights(layer: Layer) -> list[float]:
@@ -265,6 +285,11 @@ class Net(nn.Module):
         """Layer name -> its Caffe blobs, for the layers that have any."""
         return {name: list(layer.blobs) for name, layer in zip(self.layer_names, self.layers) if len(layer.blobs)}
 
+    @property
+    def split_blob_names(self) -> list[str]:
+        """The blob names Caffe's inserted Split layers would have (see the module docstring)."""
+        return list(self._split_names.values())
+
     def learnable_params(self) -> list[ParamInfo]:
         """The parameters the solver updates (shared ones once, with their owner's multipliers)."""
         return list(self._param_infos)
@@ -287,12 +312,19 @@ class Net(nn.Module):
                                  f"{list(feeds[name].shape)}")
         blobs: dict[str, torch.Tensor] = dict(feeds)
         history: dict[str, list[torch.Tensor]] = {name: [value] for name, value in feeds.items()}
-        for layer in self.layers:
+        for layer_index, layer in enumerate(self.layers):
             spec = layer.spec
             if layer.feeds_tops:
                 continue
             detached = self._detached_bottoms[spec.name]
-            bottoms = [blobs[b].detach() if i in detached else blobs[b] for i, b in enumerate(spec.bottoms)]
+            bottoms = []
+            for i, name in enumerate(spec.bottoms):
+                value = blobs[name]
+                split = self._split_names.get((layer_index, i))
+                if split is not None:
+                    value = value.view_as(value)  # this reader's own node: its gradient is the branch's
+                    history[split] = [value]
+                bottoms.append(value.detach() if i in detached else value)
             outputs = layer(*bottoms)
             for top, value in zip(spec.tops, outputs):
                 blobs[top] = value

@@ -36,18 +36,20 @@ def test_golden_case(case):
     expected_shapes = {name: tuple(shape) for name, shape in case.meta["blob_shapes"].items()
                        if name not in split_blobs}
     assert {name: net.blob_shapes[name] for name in expected_shapes} == expected_shapes
+    assert set(net.split_blob_names) == split_blobs
     assert sorted(net.outputs) == sorted(case.meta["outputs"])
     load_weights(net, case)
     z = case.arrays
     feeds = {name: torch.tensor(z[f"input/{name}"], requires_grad=True) for name in net.fed_blobs}
     outputs = net(**feeds)
     forward = case.tolerance("forward")
-    for name in expected_shapes:
-        torch.testing.assert_close(net.blobs[name].detach(), torch.from_numpy(z[f"blob/{name}"]), **forward,
+    for name in case.meta["blob_shapes"]:
+        value = net.blob_history[name][0] if name in split_blobs else net.blobs[name]
+        torch.testing.assert_close(value.detach(), torch.from_numpy(z[f"blob/{name}"]), **forward,
                                    msg=lambda m, name=name: f"{case.name}: blob '{name}': {m}")
     # Caffe's diff of a blob is the gradient of its first value: for an in-place chain (conv -> in-place
     # ReLU) the backward of the in-place layer overwrites the diff with its bottom's gradient.
-    first_values = {name: net.blob_history[name][0] for name in expected_shapes}
+    first_values = {name: net.blob_history[name][0] for name in case.meta["blob_shapes"]}
     for value in first_values.values():
         if value.requires_grad and not value.is_leaf:
             value.retain_grad()
