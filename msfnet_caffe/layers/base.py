@@ -110,6 +110,14 @@ class Layer(nn.Module):
     def error(self, message: str, location: Location | None = None) -> LayerError:
         return self.spec.error(message, location)
 
+    def param_location(self, name: str) -> Location:
+        """Where to point an error about parameter ``name``: the field when it was written, else the
+        ``xxx_param`` field, else the layer."""
+        params = self.params
+        if params is not None and params.is_set(name):
+            return params.location_of(name)
+        return self.spec.layer.location_of(self.param_field) if self.param_field else self.spec.location
+
     # --- Caffe's SetUp sequence -----------------------------------------------------------------------------
 
     def setup(self, bottom_shapes: Sequence[Shape], generator: torch.Generator | None = None) -> list[Shape]:

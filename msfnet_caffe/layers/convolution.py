@@ -14,7 +14,7 @@ from typing import Sequence
 import torch
 import torch.nn.functional as F
 
-from msfnet_caffe.proto import Kind, Location, MessageSchema, field
+from msfnet_caffe.proto import Kind, MessageSchema, field
 
 from .base import Layer, Shape, shape_str
 from .common import FILLER_PARAMETER
@@ -80,13 +80,6 @@ class _BaseConvolution(Layer):
 
     # --- parameter reading ------------------------------------------------------------------------------------
 
-    def _where(self, name: str) -> Location:
-        """Where to point an error about ``name``: the field, else the convolution_param, else the layer."""
-        params = self.params
-        if params.is_set(name):
-            return params.location_of(name)
-        # The xxx_param field's name when it was written (LayerParameter.location_of), else the layer's.
-        return self.spec.layer.location_of(self.param_field)
 
     def _spatial(self, repeated: str, h: str, w: str, default: int | None,
                  num_spatial: int) -> tuple[int, ...]:
@@ -97,24 +90,25 @@ class _BaseConvolution(Layer):
         if h and (p.is_set(h) or p.is_set(w)):
             if num_spatial != 2:
                 raise self.error(f"{h} & {w} can only be used for 2D convolution (the input has {num_spatial} "
-                                 f"spatial axes)", self._where(h if p.is_set(h) else w))
+                                 f"spatial axes)", self.param_location(h if p.is_set(h) else w))
             if p[repeated]:
                 raise self.error(f"either {repeated} or {h}/{w} should be specified; not both",
-                                 self._where(repeated))
+                                 self.param_location(repeated))
             if default is None or repeated == "stride":
                 for one, other in ((h, w), (w, h)):
                     if not p.is_set(one) and p[one] == 0:
-                        raise self.error(f"{one} is not set: {h} and {w} go together", self._where(other))
+                        raise self.error(f"{one} is not set: {h} and {w} go together", self.param_location(other))
             return (p[h], p[w])
         values = p[repeated]
         if not values and default is not None:
             return (default,) * num_spatial
         if not values:
-            raise self.error(f"no {repeated} given (set {repeated}, or {h} and {w} for 2D)", self._where(repeated))
+            raise self.error(f"no {repeated} given (set {repeated}, or {h} and {w} for 2D)",
+                             self.param_location(repeated))
         if len(values) not in (1, num_spatial):
             raise self.error(f"{repeated} must be specified once, or once per spatial dimension "
                              f"({repeated} specified {len(values)} times; {num_spatial} spatial dims)",
-                             self._where(repeated))
+                             self.param_location(repeated))
         return tuple(values[0 if len(values) == 1 else i] for i in range(num_spatial))
 
     def layer_setup(self, bottom_shapes: list[Shape], generator: torch.Generator | None) -> None:
@@ -126,7 +120,7 @@ class _BaseConvolution(Layer):
         num_axes = len(first)
         if not -num_axes <= p.axis < num_axes:
             raise self.error(f"axis {p.axis} out of range for the {num_axes}-D bottom {shape_str(first)}",
-                             self._where("axis"))
+                             self.param_location("axis"))
         self.channel_axis = p.axis % num_axes
         self.num_spatial = num_axes - self.channel_axis - 1
         if self.num_spatial not in _CONV:
@@ -137,15 +131,16 @@ class _BaseConvolution(Layer):
         names = ("kernel_h", "kernel_w") if p.is_set("kernel_h") or p.is_set("kernel_w") else ("kernel_size",) * n
         for name, value in zip(names, kernel):
             if value <= 0:
-                raise self.error(f"filter dimensions must be nonzero (kernel {list(kernel)})", self._where(name))
+                raise self.error(f"filter dimensions must be nonzero (kernel {list(kernel)})",
+                                 self.param_location(name))
         stride = self._spatial("stride", "stride_h", "stride_w", 1, n)
         if any(s <= 0 for s in stride):
             where = "stride" if p.stride else "stride_h" if stride[0] <= 0 else "stride_w"
-            raise self.error(f"stride dimensions must be nonzero (stride {list(stride)})", self._where(where))
+            raise self.error(f"stride dimensions must be nonzero (stride {list(stride)})", self.param_location(where))
         pad = self._spatial("pad", "pad_h", "pad_w", 0, n)
         dilation = self._spatial("dilation", None, None, 1, n)
         if any(d <= 0 for d in dilation):
-            raise self.error(f"dilation must be nonzero (dilation {list(dilation)})", self._where("dilation"))
+            raise self.error(f"dilation must be nonzero (dilation {list(dilation)})", self.param_location("dilation"))
         self.kernel, self.stride, self.pad, self.dilation = kernel, stride, pad, dilation
 
         self.channels = first[self.channel_axis]
@@ -153,16 +148,16 @@ class _BaseConvolution(Layer):
         if self.num_output <= 0:
             raise self.error("num_output must be > 0" + ("" if p.is_set("num_output") else
                                                          " (ConvolutionParameter.num_output is not set)"),
-                             self._where("num_output"))
+                             self.param_location("num_output"))
         self.group = p.group
         if self.group <= 0:
-            raise self.error("group must be > 0", self._where("group"))
+            raise self.error("group must be > 0", self.param_location("group"))
         if self.channels % self.group:
             raise self.error(f"the {self.channels} input channels are not a multiple of group {self.group}",
-                             self._where("group"))
+                             self.param_location("group"))
         if self.num_output % self.group:
             raise self.error(f"num_output {self.num_output} is not a multiple of group {self.group}",
-                             self._where("group"))
+                             self.param_location("group"))
         if self.reverse_dimensions:
             out_channels, in_channels = self.channels, self.num_output
         else:

@@ -68,10 +68,6 @@ class Correlation1DLayer(Layer):
     exact_bottoms = 2
     exact_tops = 1
 
-    def _where(self, name: str):
-        p = self.params
-        return p.location_of(name) if p.is_set(name) else None
-
     def layer_setup(self, bottom_shapes: list[Shape], generator: torch.Generator | None) -> None:
         p = self.params
         if not p.is_set("kernel_size"):
@@ -106,7 +102,7 @@ class Correlation1DLayer(Layer):
             location = None
             for name in _CHECKED_FIELDS:
                 if f": {name} must" in message:
-                    location = self._where(name)
+                    location = self.param_location(name)
                     break
             raise self.error(message, location) from None
         return [tuple(g.output_shape)]

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import torch
 
-from msfnet_caffe.proto import Kind, Location, MessageSchema, field
+from msfnet_caffe.proto import Kind, MessageSchema, field
 
 from .base import Layer, Shape, shape_str
 from .registry import register_layer
@@ -41,24 +41,18 @@ class Crop(Layer):
     exact_bottoms = 2
     exact_tops = 1
 
-    def _where(self, name: str) -> Location:
-        params = self.params
-        if params.is_set(name):
-            return params.location_of(name)
-        # The xxx_param field's name when it was written (LayerParameter.location_of), else the layer's.
-        return self.spec.layer.location_of(self.param_field)
 
     def layer_setup(self, bottom_shapes: list[Shape], generator: torch.Generator | None) -> None:
         p = self.params
         num_axes = len(bottom_shapes[0])
         if not -num_axes <= p.axis < num_axes:
             raise self.error(f"crop axis {p.axis} out of range for the {num_axes}-D bottom 0 "
-                             f"{shape_str(bottom_shapes[0])}", self._where("axis"))
+                             f"{shape_str(bottom_shapes[0])}", self.param_location("axis"))
         self.axis = p.axis % num_axes
         if len(p.offset) > 1 and self.axis + len(p.offset) != num_axes:
             raise self.error(f"number of offset values specified ({len(p.offset)}) must be equal to the number "
                              f"of dimensions following axis {self.axis} ({num_axes - self.axis})",
-                             self._where("offset"))
+                             self.param_location("offset"))
 
     def offsets(self, num_axes: int) -> tuple[int, ...]:
         """The crop offset of every axis (0 before ``axis``)."""
@@ -76,7 +70,7 @@ class Crop(Layer):
         for i in range(self.axis, len(data)):
             if data[i] - offsets[i] < reference[i]:
                 raise self.error(f"the crop for dimension {i} is out-of-bounds with size {reference[i]} and offset "
-                                 f"{offsets[i]} (bottom 0 is {shape_str(data)})", self._where("offset"))
+                                 f"{offsets[i]} (bottom 0 is {shape_str(data)})", self.param_location("offset"))
             top[i] = reference[i]
         return [tuple(top)]
 

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from msfnet_caffe.proto import Kind, Location, MessageSchema, field
+from msfnet_caffe.proto import Kind, MessageSchema, field
 
 from .base import Layer, Shape, shape_str
 from .registry import register_layer
@@ -141,18 +141,12 @@ class Pooling(Layer):
     min_tops = 1
     max_tops = 2
 
-    def _where(self, name: str) -> Location:
-        params = self.params
-        if params.is_set(name):
-            return params.location_of(name)
-        # The xxx_param field's name when it was written (LayerParameter.location_of), else the layer's.
-        return self.spec.layer.location_of(self.param_field)
 
     def layer_setup(self, bottom_shapes: list[Shape], generator: torch.Generator | None) -> None:
         p = self.params
         self.pool = p.pool
         if self.pool == PoolMethod.STOCHASTIC:
-            raise self.error("pool: STOCHASTIC is not supported (only MAX and AVE)", self._where("pool"))
+            raise self.error("pool: STOCHASTIC is not supported (only MAX and AVE)", self.param_location("pool"))
         if self.pool != PoolMethod.MAX and len(self.spec.tops) > 1:
             raise self.error(f"takes at most 1 top blob with pool: {self.pool.name} (the mask top is MAX's), "
                              f"got {len(self.spec.tops)}")
@@ -162,20 +156,20 @@ class Pooling(Layer):
             if has_size or has_h or has_w:
                 name = "kernel_size" if has_size else "kernel_h" if has_h else "kernel_w"
                 raise self.error("with global_pooling: true the filter size cannot be specified",
-                                 self._where(name))
+                                 self.param_location(name))
         else:
             if has_size and has_h and has_w:
                 raise self.error("filter size is kernel_size OR kernel_h and kernel_w; not both",
-                                 self._where("kernel_h"))
+                                 self.param_location("kernel_h"))
             if not has_size and not (has_h and has_w):
                 raise self.error("for non-square filters both kernel_h and kernel_w are required"
                                  if has_h or has_w else "no filter size: set kernel_size (or kernel_h and kernel_w)",
-                                 self._where("kernel_h" if has_h else "kernel_w"))
+                                 self.param_location("kernel_h" if has_h else "kernel_w"))
         for name, one in (("pad", "pad"), ("stride", "stride")):
             has_one, h_set, w_set = p.is_set(one), p.is_set(f"{name}_h"), p.is_set(f"{name}_w")
             if (h_set or w_set) and (has_one or not (h_set and w_set)):
                 raise self.error(f"{name} is {name} OR {name}_h and {name}_w are required",
-                                 self._where(f"{name}_h" if h_set else f"{name}_w"))
+                                 self.param_location(f"{name}_h" if h_set else f"{name}_w"))
         if len(bottom_shapes[0]) != 4:
             raise self.error(f"input must have 4 axes, corresponding to (num, channels, height, width), got "
                              f"{shape_str(bottom_shapes[0])}")
@@ -187,20 +181,21 @@ class Pooling(Layer):
             self.kernel = (p.kernel_h, p.kernel_w)
         if min(self.kernel) <= 0:
             name = "kernel_size" if has_size else "kernel_h" if self.kernel[0] <= 0 else "kernel_w"
-            raise self.error(f"filter dimensions cannot be zero (kernel {list(self.kernel)})", self._where(name))
+            raise self.error(f"filter dimensions cannot be zero (kernel {list(self.kernel)})",
+                             self.param_location(name))
         self.pad = (p.pad_h, p.pad_w) if p.is_set("pad_h") else (p.pad, p.pad)
         self.stride = (p.stride_h, p.stride_w) if p.is_set("stride_h") else (p.stride, p.stride)
         if self.global_pooling and (self.pad != (0, 0) or self.stride != (1, 1)):
             raise self.error("with global_pooling: true only pad = 0 and stride = 1 are allowed",
-                             self._where("pad" if self.pad != (0, 0) else "stride"))
+                             self.param_location("pad" if self.pad != (0, 0) else "stride"))
         if min(self.stride) <= 0:
             raise self.error(f"stride must be nonzero (stride {list(self.stride)})",
-                             self._where("stride_h" if p.is_set("stride_h") else "stride"))
+                             self.param_location("stride_h" if p.is_set("stride_h") else "stride"))
         if self.pad != (0, 0):
             for axis, (pad, kernel) in enumerate(zip(self.pad, self.kernel)):
                 if pad >= kernel:
                     name = ("pad_h", "pad_w")[axis] if p.is_set("pad_h") else "pad"
-                    raise self.error(f"pad {pad} must be smaller than the kernel {kernel}", self._where(name))
+                    raise self.error(f"pad {pad} must be smaller than the kernel {kernel}", self.param_location(name))
         self.round_mode = p.round_mode
 
     def geometry(self, shape: Shape) -> tuple[PoolingGeometry, PoolingGeometry]:
