@@ -505,26 +505,20 @@ def _finish_blob(r: _Reader, b: _RawBlob, what: str
     if any(d < 0 for d in shape):
         raise r.error(b.offset, what, f"negative dimension in shape {list(shape)}")
     count = math.prod(shape)
-    if b.ddata:
-        values, field_name = _join(b.ddata, np.float64), "double_data"
-    else:
-        values, field_name = _join(b.data, np.float32), "data"
-    if values.size != count:
-        raise r.error(b.offset, what,
-                      f"shape {list(shape)}{' (legacy num/channels/height/width)' if legacy else ''}"
-                      f" holds {count} values but {field_name} has {values.size}")
-    diff = None
-    if b.ddiff or b.diff:
-        if b.ddiff:
-            diff, field_name = _join(b.ddiff, np.float64), "double_diff"
-        else:
-            diff, field_name = _join(b.diff, np.float32), "diff"
-        if diff.size != count:
+
+    def values_of(doubles, floats, name: str) -> np.ndarray:
+        # double_<name> wins over <name>, as Caffe's FromProto reads it.
+        values, field_name = (_join(doubles, np.float64), f"double_{name}") if doubles else \
+            (_join(floats, np.float32), name)
+        if values.size != count:
             raise r.error(b.offset, what,
-                          f"shape {list(shape)} holds {count} values but "
-                          f"{field_name} has {diff.size}")
-        diff = diff.reshape(shape)
-    return values.reshape(shape), diff, legacy
+                          f"shape {list(shape)}{' (legacy num/channels/height/width)' if legacy else ''}"
+                          f" holds {count} values but {field_name} has {values.size}")
+        return values.reshape(shape)
+
+    values = values_of(b.ddata, b.data, "data")
+    diff = values_of(b.ddiff, b.diff, "diff") if (b.ddiff or b.diff) else None
+    return values, diff, legacy
 
 
 def _finish_blobs(r: _Reader, raws: list[_RawBlob], layer: CaffeLayer,

@@ -122,14 +122,14 @@ class Net(nn.Module):
         self._versions: dict[str, tuple[str, int, list[tuple[int, int]]]] = {}
         self._all_versions: list[tuple[str, str, int, list[tuple[int, int]]]] = []
         self._declare_net_inputs(net, message.location)
-        consumed: set[str] = set()
         shared: dict[str, tuple[str, int, nn.Parameter]] = {}
         for layer_params in net.layer:
             if not self._included(layer_params):
                 continue
             layer = self._create(layer_params)
-            self._connect(layer, generator, consumed, shared)
-        self.outputs = [name for name in self.blob_shapes if name not in consumed]
+            self._connect(layer, generator, shared)
+        # The outputs: blobs whose last value no layer reads (Caffe's remaining available blobs).
+        self.outputs = [name for name, (_, _, readers) in self._versions.items() if not readers]
         # Caffe's InsertSplits naming: the k-th reader of a value read more than once.
         self._split_names: dict[tuple[int, int], str] = {}
         for blob, producer, top_index, readers in self._all_versions:
@@ -193,7 +193,7 @@ class Net(nn.Module):
             raise layer.error(f"a layer named '{layer.spec.name}' already exists")
         return layer
 
-    def _connect(self, layer: Layer, generator: torch.Generator, consumed: set[str],
+    def _connect(self, layer: Layer, generator: torch.Generator,
                  shared: dict[str, tuple[str, int, nn.Parameter]]) -> None:
         spec = layer.spec
         log.info("Creating Layer %s", spec.name)
@@ -217,14 +217,12 @@ class Net(nn.Module):
         log.info("Setting up %s", spec.name)
         top_shapes = layer.setup([self.blob_shapes[b] for b in spec.bottoms], generator)
         layer.generator = generator
-        consumed.update(spec.bottoms)
         for index, bottom in enumerate(spec.bottoms):
             self._versions[bottom][2].append((len(self.layers), index))
         weights = self._loss_weights(layer)
         for index, (top, shape, weight) in enumerate(zip(spec.tops, top_shapes, weights)):
             self.blob_shapes[top] = shape
             self._new_version(top, spec.name, index)
-            consumed.discard(top)  # an in-place top is a new value of the blob: an output unless consumed later
             log.info("Top shape: %s", shape_str(shape))
             if weight:
                 self.loss_weights[top] = weight

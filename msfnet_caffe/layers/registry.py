@@ -2,7 +2,7 @@
 which is LayerParameter's common fields plus the ``xxx_param`` field of every registered layer type."""
 from __future__ import annotations
 
-from msfnet_caffe.proto import Kind, Location, Message, MessageSchema, Params, SchemaError, field
+from msfnet_caffe.proto import Kind, Location, Message, MessageSchema, Params, field
 
 from .base import Layer, LayerError, LayerSpec
 from .common import LAYER_PARAMETER_BASE, Phase
@@ -92,6 +92,3 @@ def create_layer(layer: Params, phase: Phase | None = None) -> Layer:
                      params=params, location=location, phase=layer.phase if phase is None else phase)
     return cls(spec)
 
-
-# Re-exported for callers that catch both kinds of build errors.
-BuildError = (SchemaError, LayerError)
