@@ -71,20 +71,6 @@ class _Failure(Exception):
     """A user-facing error: its text is printed as the one error line."""
 
 
-def _build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=PROG, description="Caffe-faithful MSFNet tools on PyTorch.")
-    commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    net = commands.add_parser("net", help="build a net and print its layers, shapes, parameters and FLOPs",
-                              description="Build a net from prototxt and print every layer with its top shapes, "
-                                          "parameter count and forward FLOPs, then the totals.")
-    net.add_argument("--model", required=True, metavar="NET.prototxt", help="the net definition")
-    net.add_argument("--phase", type=str.upper, choices=["TRAIN", "TEST"], default="TEST",
-                     help="the phase whose include/exclude rules select the layers (default: TEST)")
-    net.add_argument("--weights", metavar="W.caffemodel", help="weights to copy in (by layer name, as Caffe)")
-    net.add_argument("-v", "--verbose", action="store_true", help="log the net's setup (INFO) to stderr")
-    return parser
-
-
 def _require_file(path: str, what: str) -> Path:
     if not os.path.exists(path):
         raise _Failure(f"{path}: no such {what} file")
@@ -125,6 +111,30 @@ def _cmd_net(args: argparse.Namespace, out) -> None:
     print(f"Total FLOPs: {total_flops}", file=out)
 
 
+def _add_net_command(commands) -> None:
+    net = commands.add_parser("net", help="build a net and print its layers, shapes, parameters and FLOPs",
+                              description="Build a net from prototxt and print every layer with its top shapes, "
+                                          "parameter count and forward FLOPs, then the totals.")
+    net.add_argument("--model", required=True, metavar="NET.prototxt", help="the net definition")
+    net.add_argument("--phase", type=str.upper, choices=["TRAIN", "TEST"], default="TEST",
+                     help="the phase whose include/exclude rules select the layers (default: TEST)")
+    net.add_argument("--weights", metavar="W.caffemodel", help="weights to copy in (by layer name, as Caffe)")
+    net.add_argument("-v", "--verbose", action="store_true", help="log the net's setup (INFO) to stderr")
+    net.set_defaults(run=_cmd_net)
+
+
+# Each command adds its subparser and sets ``run`` (a function of the parsed arguments and stdout).
+_COMMAND_ADDERS = [_add_net_command]
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=PROG, description="Caffe-faithful MSFNet tools on PyTorch.")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for add_command in _COMMAND_ADDERS:
+        add_command(commands)
+    return parser
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Runs the command line; returns the exit status (0 success, 1 a file could not be used)."""
     args = _build_parser().parse_args(argv)
@@ -135,8 +145,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         root.addHandler(handler)
         root.setLevel(logging.INFO)
     try:
-        if args.command == "net":
-            _cmd_net(args, sys.stdout)
+        args.run(args, sys.stdout)
     except (_Failure, ValueError, OSError) as error:
         message = " ".join(str(error).split("\n")) or type(error).__name__
         print(f"{PROG}: error: {message}", file=sys.stderr)
