@@ -29,7 +29,7 @@ setup(
     description="A Caffe-faithful reimplementation of MSFNet (ACML 2018) on PyTorch",
     packages=find_packages(include=["msfnet_caffe", "msfnet_caffe.*"]),
     python_requires=">=3.10",
-    install_requires=["torch>=2.4", "numpy"],
+    install_requires=["torch>=2.4", "numpy", "opencv-python-headless"],
     extras_require={"test": ["pytest"]},
     ext_modules=[
         CppExtension(
