@@ -123,8 +123,34 @@ def _add_net_command(commands) -> None:
     net.set_defaults(run=_cmd_net)
 
 
+def _cmd_draw(args: argparse.Namespace, out) -> None:
+    from msfnet_caffe.draw import draw
+    from msfnet_caffe.net import Net
+
+    net = Net(_require_file(args.model, "model"), args.phase)
+    path = draw(net, args.output, rankdir=args.rankdir, shapes=not args.no_shapes)
+    print(f"Drawing net '{net.name}' ({net.phase.name}, {len(net.layers)} layers) to {path}", file=out)
+
+
+def _add_draw_command(commands) -> None:
+    from msfnet_caffe.draw import RANKDIRS
+
+    draw = commands.add_parser("draw", help="draw a net as a graph (.dot, or .png/.svg/.pdf with Graphviz)",
+                               description="Draw a net like Caffe's draw_net.py: layers as nodes, blobs as edges "
+                                           "labelled with their shapes. The output's extension picks the format: "
+                                           ".dot is written directly, .png/.svg/.pdf need Graphviz's dot.")
+    draw.add_argument("--model", required=True, metavar="NET.prototxt", help="the net definition")
+    draw.add_argument("output", metavar="OUT.dot|OUT.png|OUT.svg|OUT.pdf", help="the picture to write")
+    draw.add_argument("--phase", type=str.upper, choices=["TRAIN", "TEST"], default="TEST",
+                      help="the phase whose include/exclude rules select the layers (default: TEST)")
+    draw.add_argument("--rankdir", type=str.upper, choices=RANKDIRS, default="LR",
+                      help="direction of the graph layout, as draw_net.py (default: LR)")
+    draw.add_argument("--no-shapes", action="store_true", help="label edges with blob names only")
+    draw.set_defaults(run=_cmd_draw)
+
+
 # Each command adds its subparser and sets ``run`` (a function of the parsed arguments and stdout).
-_COMMAND_ADDERS = [_add_net_command]
+_COMMAND_ADDERS = [_add_net_command, _add_draw_command]
 
 
 def _build_parser() -> argparse.ArgumentParser:
