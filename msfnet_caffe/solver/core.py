@@ -1,0 +1,521 @@
+"""The Solver: Caffe's ``Solver`` / ``SGDSolver`` training loop on a :class:`~msfnet_caffe.net.Net`.
+
+``Solver(spec)`` follows ``Solver::Init``: seed (``random_seed`` ≥ 0: ``torch.manual_seed``; else a
+nondeterministic seed), build the train net (phase TRAIN) and the test nets (phase TEST), which share the train
+net's parameters by layer name (``ShareTrainedLayersWith``, done once: the tensors are the same objects), and
+create the update rule's history. Parameters with ``lr_mult: 0`` get no gradient (Caffe sets their
+``param_propagate_down`` false, so their diff stays 0).
+
+One iteration (``Solver::Step``): clear the parameter gradients; test when ``iter % test_interval == 0`` (at 0
+only with ``test_initialization``); ``iter_size`` forward/backward passes accumulate gradients, the loss is their
+float32 mean, smoothed over ``average_loss`` iterations for the log; ``ApplyUpdate``: rate = GetLearningRate(),
+clip (global L2 norm of all diffs > clip_gradients → every diff × clip / norm), then per parameter: diff ×=
+1 / iter_size, regularise (L2: diff += local_decay · w; L1: diff += local_decay · sign(w), sign(0) = 0; with
+local_decay = weight_decay · decay_mult, skipped when 0), the rule's update with local_rate = rate · lr_mult,
+and ``w −= update`` for all; ``iter += 1``; snapshot when ``iter % snapshot == 0`` or asked to; stop when asked.
+``solve()`` is ``Solver::Solve``: restore if given, step to ``max_iter``, snapshot after training (unless the last
+periodic snapshot was at that iteration), a final forward-only display and test.
+
+Inputs: a net whose blobs are fed from outside (Input layers, net inputs) needs ``train_feed(iteration,
+pass_index)`` / ``test_feed(test_net_id, test_iteration)`` returning the tensors by name; DummyData and data
+layers produce their own. ``action_request`` (Caffe's action function, e.g. the signal handler) is polled after
+every iteration and test batch; ``callbacks`` are called with the solver after every iteration.
+
+Log lines are Caffe's text (``Iteration 20 (12.3 iter/s, 1.62s/20 iters), loss = 0.0123``), numbers printed as
+C++'s ``ostream`` prints them (6 significant digits). Output blobs are listed in name order, as Caffe's
+``std::set`` of available blobs orders them.
+"""
+from __future__ import annotations
+
+import enum
+import logging
+import os
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from msfnet_caffe.caffemodel import SolverState, read_solverstate, write_caffemodel, write_solverstate
+from msfnet_caffe.net import Net
+from msfnet_caffe.net_io import copy_from, to_caffe_layers
+from msfnet_caffe.proto import Message, SchemaError, to_text
+
+from .lr_policy import LearningRateSchedule
+from .parameter import NetSource, Regularization, SolverMode, SolverSpec, read_solver_parameter
+from .resume_state import read_resume_state, resume_state_path, write_resume_state
+
+__all__ = ["Feed", "SnapshotFiles", "Solver", "SolverAction", "SolverError", "TestFeed", "cpp_float",
+           "select_device"]
+
+log = logging.getLogger("msfnet_caffe.solver")
+
+f32 = np.float32
+
+# train_feed(iteration, pass_index) and test_feed(test_net_id, test_iteration) -> the fed blobs by name.
+Feed = Callable[[int, int], Mapping[str, torch.Tensor]]
+TestFeed = Callable[[int, int], Mapping[str, torch.Tensor]]
+
+
+class SolverError(ValueError):
+    """A solver that cannot be set up or restored (the message names the file, net, layer or blob)."""
+
+
+class SolverAction(enum.Enum):
+    """Caffe's SolverAction: what an action request asks of the solver."""
+
+    NONE = 0
+    STOP = 1
+    SNAPSHOT = 2
+
+
+@dataclass(frozen=True)
+class SnapshotFiles:
+    """The files one snapshot wrote."""
+
+    caffemodel: str
+    solverstate: str
+    resume_state: str
+
+
+def cpp_float(value) -> str:
+    """A number as C++'s ``ostream << float`` prints it (``%g``, 6 significant digits)."""
+    return f"{float(value):g}"
+
+
+def select_device(gpu: str | None, spec: SolverSpec | None = None) -> torch.device:
+    """The device of caffe's ``-gpu`` flag: ``None`` → the solver's ``solver_mode: GPU`` / ``device_id`` when
+    the file sets solver_mode (caffe.proto's default GPU counts only when written, as in ``caffe train``), else
+    the CPU; ``"cpu"``; ``"all"`` (every CUDA device); ``"N"`` or ``"N,M"``. CUDA without a CUDA device, an
+    unknown id or several devices (Caffe's NCCL data parallelism is not implemented) are SolverErrors."""
+    if gpu is None:
+        if spec is None or not spec.params.is_set("solver_mode") or spec.params.solver_mode is SolverMode.CPU:
+            return torch.device("cpu")
+        origin = f"{spec.params.location_of('solver_mode')}: solver_mode: GPU (device_id {spec.params.device_id})"
+        ids = [spec.params.device_id]
+    elif gpu.strip().lower() == "cpu":
+        return torch.device("cpu")
+    elif gpu.strip().lower() == "all":
+        origin = "--gpu all"
+        ids = list(range(torch.cuda.device_count())) if torch.cuda.is_available() else []
+    else:
+        origin = f"--gpu {gpu}"
+        try:
+            ids = [int(part) for part in gpu.split(",")]
+        except ValueError:
+            raise SolverError(f"{origin}: expected 'cpu', 'all' or device ids such as '0' or '0,1'") from None
+    if not torch.cuda.is_available():
+        raise SolverError(f"{origin} asks for CUDA, but CUDA is not available (torch {torch.__version__}, "
+                          f"{'built without CUDA' if torch.version.cuda is None else 'no CUDA device visible'}); "
+                          f"use --gpu cpu")
+    if len(ids) != 1:
+        raise SolverError(f"{origin}: training on {len(ids)} GPUs (Caffe's NCCL data parallelism) is not "
+                          f"implemented; choose one device")
+    if not 0 <= ids[0] < torch.cuda.device_count():
+        raise SolverError(f"{origin}: there is no CUDA device {ids[0]} ({torch.cuda.device_count()} visible)")
+    return torch.device("cuda", ids[0])
+
+
+class Solver:
+    """Caffe's solver (see the module docstring).
+
+    Args:
+        solver: a solver prototxt path, prototxt text, a parsed Message or a :class:`SolverSpec`.
+        train_feed / test_feed: see the module docstring (needed only for nets with fed blobs).
+        device: where the nets run; default :func:`select_device` of the solver file.
+        weights: weights files to initialise from (Caffe's ``LoadNetWeights``; a name may hold several,
+            comma-separated); default the solver's own ``weights`` fields.
+
+    Attributes: ``spec``, ``net``, ``test_nets``, ``iter`` (updates done), ``current_step``, ``history`` (the
+    rule's history blobs, Caffe's order), ``smoothed_loss``, ``test_scores`` (the last test's mean scores per
+    test net: a list of (output name, value)), ``requested_early_exit``.
+    """
+
+    def __init__(self, solver: str | os.PathLike | Message | SolverSpec, *, train_feed: Feed | None = None,
+                 test_feed: TestFeed | None = None, device: torch.device | str | None = None,
+                 weights: Sequence[str] | None = None):
+        self.spec = solver if isinstance(solver, SolverSpec) else read_solver_parameter(solver)
+        p = self.spec.params
+        log.info("Initializing solver from parameters: \n%s", to_text(self.spec.message).rstrip("\n"))
+        self._check_snapshot_prefix()
+        self.device = torch.device(device) if device is not None else select_device(None, self.spec)
+        if p.random_seed >= 0:
+            torch.manual_seed(p.random_seed)
+        else:
+            torch.seed()
+        seed = torch.initial_seed()
+        train = self.spec.train_net
+        self.net = self._build_net(train, seed, f"Creating training net from {train.description}" if train.path
+                                   else f"Creating training net specified in {train.description}.")
+        self.test_nets: list[Net] = []
+        for i, source in enumerate(self.spec.test_nets):
+            net = self._build_net(source, (seed + 1 + i) % 2**64,
+                                  f"Creating test net (#{i}) specified by {source.description}")
+            self._share_trained_layers(net)
+            self.test_nets.append(net)
+        self.train_feed = train_feed
+        self.test_feed = test_feed
+        self._check_feeds()
+        self.learnable = self.net.learnable_params()
+        for info in self.learnable:
+            if info.lr_mult == 0:
+                info.parameter.requires_grad_(False)
+        self.rule = self.spec.update_rule(p, [info.parameter.detach() for info in self.learnable])
+        self.schedule = LearningRateSchedule(p, self.spec.lr_policy)
+        self.iter = 0
+        self.smoothed_loss = f32(0)
+        self._losses: list[f32] = []
+        self._iterations_last = 0
+        self._diffs: list[torch.Tensor] | None = None
+        self.test_scores: list[list[tuple[str, float]]] = [[] for _ in self.test_nets]
+        self.requested_early_exit = False
+        self.action_request: Callable[[], SolverAction] | None = None
+        self.callbacks: list[Callable[[Solver], None]] = []
+        self.load_weights(list(p.weights) if weights is None else weights)
+        log.info("Solver scaffolding done.")
+
+    # --- set-up ---------------------------------------------------------------------------------------------
+
+    def _check_snapshot_prefix(self) -> None:
+        """Caffe's CheckSnapshotWritePermissions, also when only the final snapshot will be written."""
+        p = self.spec.params
+        if not (p.snapshot > 0 or p.snapshot_after_train):
+            return
+        folder = os.path.dirname(self.spec.snapshot_prefix) or "."
+        if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
+            raise SchemaError(p.location_of("snapshot_prefix"), f"Cannot write to snapshot prefix "
+                                                                f"'{self.spec.snapshot_prefix}'. Make sure that the "
+                                                                f"directory exists and is writeable.")
+
+    def _build_net(self, source: NetSource, seed: int, announcement: str) -> Net:
+        message = source.load()
+        phase, level, stages = source.net_state(message)
+        log.info("%s", announcement)
+        net = Net(message, phase, level=level, stages=stages, seed=seed)
+        return net.to(self.device)
+
+    def _share_trained_layers(self, test_net: Net) -> None:
+        """Caffe's ShareTrainedLayersWith: a test layer named like a train layer uses its parameter tensors."""
+        train_layers = dict(zip(self.net.layer_names, self.net.layers))
+        for name, layer in zip(test_net.layer_names, test_net.layers):
+            source = train_layers.get(name)
+            if source is None or (not len(source.blobs) and not len(layer.blobs)):
+                continue
+            if len(source.blobs) != len(layer.blobs):
+                raise SolverError(f"cannot share the parameters of layer '{name}': the train net's layer has "
+                                  f"{len(source.blobs)} blobs, the test net's {len(layer.blobs)}")
+            for j, (blob, target) in enumerate(zip(source.blobs, layer.blobs)):
+                if blob.shape != target.shape:
+                    raise SolverError(f"Cannot share param {j} weights from layer '{name}'; shape mismatch. Source "
+                                      f"param shape is {list(blob.shape)}; target param shape is "
+                                      f"{list(target.shape)}")
+                layer.blobs[j] = blob
+
+    def _check_feeds(self) -> None:
+        for net, feed, what in [(self.net, self.train_feed, "train_feed")] + [
+                (net, self.test_feed, "test_feed") for net in self.test_nets]:
+            if net.fed_blobs and feed is None:
+                raise SolverError(f"net '{net.name}' ({net.phase.name}) has blobs fed from outside "
+                                  f"({', '.join(net.fed_blobs)}: Input layers or net inputs), which the solver "
+                                  f"cannot fill: pass {what}= to Solver (Python API) or produce them with DummyData "
+                                  f"or data layers")
+
+    def load_weights(self, names: Sequence[str]) -> None:
+        """Caffe's LoadNetWeights / CopyLayers: each file (names may be comma-separated) is copied into the
+        train net and every test net by layer name (a shape mismatch is a CaffeWeightsError)."""
+        for name in (part for entry in names for part in entry.split(",") if part):
+            log.info("Finetuning from %s", name)
+            for net in [self.net, *self.test_nets]:
+                copy_from(net, name)
+
+    # --- state ----------------------------------------------------------------------------------------------
+
+    @property
+    def current_step(self) -> int:
+        return self.schedule.current_step
+
+    @property
+    def history(self) -> list[torch.Tensor]:
+        return self.rule.history
+
+    def learning_rate(self) -> float:
+        """GetLearningRate at the current iteration (advances ``current_step`` as Caffe does)."""
+        return self.schedule.rate(self.iter)
+
+    def _requested_action(self) -> SolverAction:
+        return self.action_request() if self.action_request is not None else SolverAction.NONE
+
+    # --- running --------------------------------------------------------------------------------------------
+
+    def _run(self, net: Net, feed, *feed_args) -> None:
+        feeds = {}
+        if net.fed_blobs:
+            feeds = {name: tensor.to(self.device) for name, tensor in feed(*feed_args).items()}
+        net(**feeds)
+
+    def _forward_backward(self, pass_index: int) -> f32:
+        self._run(self.net, self.train_feed, self.iter, pass_index)
+        if not self.net.loss_weights:
+            return f32(0)
+        loss = self.net.loss()
+        if loss.requires_grad:
+            loss.backward()
+        return f32(loss.item())
+
+    def _update_smoothed_loss(self, loss: f32, start_iter: int) -> None:
+        """Caffe's UpdateSmoothedLoss, in float32."""
+        average_loss = self.spec.params.average_loss
+        if len(self._losses) < average_loss:
+            self._losses.append(loss)
+            size = len(self._losses)
+            self.smoothed_loss = f32(f32(self.smoothed_loss * f32(size - 1) + loss) / f32(size))
+        else:
+            index = (self.iter - start_iter) % average_loss
+            self.smoothed_loss = f32(self.smoothed_loss + f32(loss - self._losses[index]) / f32(average_loss))
+            self._losses[index] = loss
+
+    def step(self, iters: int) -> None:
+        """Caffe's Solver::Step: ``iters`` iterations (fewer when stopped)."""
+        p = self.spec.params
+        start_iter = self.iter
+        stop_iter = self.iter + iters
+        self._losses = []
+        self.smoothed_loss = f32(0)
+        # Caffe leaves iterations_last_ at 0 after a restore, which inflates the first iter/s; start it here.
+        self._iterations_last = self.iter
+        timer = time.perf_counter()
+        while self.iter < stop_iter:
+            self._clear_param_diffs()
+            if p.test_interval and self.iter % p.test_interval == 0 and (self.iter > 0 or p.test_initialization):
+                self.test_all()
+                if self.requested_early_exit:
+                    break
+            display = p.display and self.iter % p.display == 0
+            loss = f32(0)
+            for pass_index in range(p.iter_size):
+                loss = f32(loss + self._forward_backward(pass_index))
+            loss = f32(loss / f32(p.iter_size))
+            self._update_smoothed_loss(loss, start_iter)
+            if display:
+                lapse = f32(time.perf_counter() - timer)
+                per_s = f32(f32(self.iter - self._iterations_last) / (lapse if lapse else f32(1)))
+                log.info("Iteration %d (%s iter/s, %ss/%d iters), loss = %s", self.iter, cpp_float(per_s),
+                         cpp_float(lapse), p.display, cpp_float(self.smoothed_loss))
+                timer = time.perf_counter()
+                self._iterations_last = self.iter
+                self._log_outputs(self.net, "Train", self._output_values(self.net))
+            self.apply_update()
+            self.iter += 1
+            request = self._requested_action()
+            if (p.snapshot and self.iter % p.snapshot == 0) or request is SolverAction.SNAPSHOT:
+                self.snapshot()
+            for callback in self.callbacks:
+                callback(self)
+            if request is SolverAction.STOP:
+                self.requested_early_exit = True
+                break
+
+    def solve(self, resume_file: str | os.PathLike | None = None) -> None:
+        """Caffe's Solver::Solve (see the module docstring)."""
+        p = self.spec.params
+        log.info("Solving %s", self.net.name)
+        log.info("Learning Rate Policy: %s", self.spec.lr_policy.value)
+        self.requested_early_exit = False
+        if resume_file is not None:
+            log.info("Restoring previous solver status from %s", os.fspath(resume_file))
+            self.restore(resume_file)
+        start_iter = self.iter
+        self.step(p.max_iter - self.iter)
+        if p.snapshot_after_train and (not p.snapshot or self.iter % p.snapshot != 0):
+            self.snapshot()
+        if self.requested_early_exit:
+            log.info("Optimization stopped early.")
+            return
+        if p.display and self.iter % p.display == 0:
+            with torch.no_grad():
+                self._run(self.net, self.train_feed, self.iter, 0)
+                loss = f32(self.net.loss().item()) if self.net.loss_weights else f32(0)
+            self._update_smoothed_loss(loss, start_iter)
+            log.info("Iteration %d, loss = %s", self.iter, cpp_float(self.smoothed_loss))
+        if p.test_interval and self.iter % p.test_interval == 0:
+            self.test_all()
+        log.info("Optimization Done.")
+
+    # --- the update -----------------------------------------------------------------------------------------
+
+    def _clear_param_diffs(self) -> None:
+        for info in self.learnable:
+            info.parameter.grad = None
+        self._diffs = None
+
+    def apply_update(self) -> None:
+        """Caffe's SGDSolver::ApplyUpdate on the gradients of the last forward/backward passes."""
+        p = self.spec.params
+        rate = self.learning_rate()
+        if p.display and self.iter % p.display == 0:
+            log.info("Iteration %d, lr = %s", self.iter, cpp_float(rate))
+        with torch.no_grad():
+            diffs = [info.parameter.grad if info.parameter.grad is not None else torch.zeros_like(info.parameter)
+                     for info in self.learnable]
+            self._clip_gradients(diffs)
+            updates = []
+            for index, (info, diff) in enumerate(zip(self.learnable, diffs)):
+                if p.iter_size != 1:
+                    diff.mul_(float(f32(1) / f32(p.iter_size)))
+                self._regularize(info.parameter, info.decay_mult, diff)
+                local_rate = float(f32(rate) * f32(info.lr_mult))
+                updates.append(self.rule.update_value(index, diff, local_rate, self.iter))
+            for info, update in zip(self.learnable, updates):
+                info.parameter.sub_(update)  # Net::Update: data -= diff
+        self._diffs = updates
+
+    def _clip_gradients(self, diffs: list[torch.Tensor]) -> None:
+        clip = f32(self.spec.params.clip_gradients)
+        if clip < 0:
+            return
+        sumsq = f32(0)
+        for diff in diffs:
+            flat = diff.reshape(-1)
+            sumsq = f32(sumsq + f32(torch.dot(flat, flat).item()))
+        l2norm = f32(np.sqrt(sumsq))
+        if l2norm > clip:
+            scale = f32(clip / l2norm)
+            log.info("Gradient clipping: scaling down gradients (L2 norm %s > %s) by scale factor %s",
+                     cpp_float(l2norm), cpp_float(clip), cpp_float(scale))
+            for diff in diffs:
+                diff.mul_(float(scale))
+
+    def _regularize(self, weight: torch.Tensor, decay_mult: float, diff: torch.Tensor) -> None:
+        local_decay = float(f32(self.spec.params.weight_decay) * f32(decay_mult))
+        if not local_decay:
+            return
+        source = weight if self.spec.regularization is Regularization.L2 else torch.sign(weight)
+        diff.add_(source * local_decay)
+
+    # --- outputs and testing --------------------------------------------------------------------------------
+
+    @staticmethod
+    def _output_values(net: Net) -> list[tuple[str, np.ndarray]]:
+        """Each output blob's values (float32, flattened), in Caffe's order (the blob names sorted)."""
+        return [(name, net.blobs[name].detach().to("cpu", torch.float32).reshape(-1).numpy())
+                for name in sorted(net.outputs)]
+
+    @staticmethod
+    def _log_outputs(net: Net, kind: str, outputs: list[tuple[str, np.ndarray]]) -> None:
+        index = 0
+        for name, values in outputs:
+            weight = f32(net.loss_weights.get(name, 0.0))
+            for value in values:
+                loss = f" (* {cpp_float(weight)} = {cpp_float(weight * f32(value))} loss)" if weight else ""
+                log.info("    %s net output #%d: %s = %s%s", kind, index, name, cpp_float(value), loss)
+                index += 1
+
+    def test_all(self) -> None:
+        """Caffe's TestAll: every test net, unless a stop was requested."""
+        for test_net_id in range(len(self.test_nets)):
+            if self.requested_early_exit:
+                break
+            self.test(test_net_id)
+
+    def test(self, test_net_id: int) -> None:
+        """Caffe's Solver::Test: ``test_iter`` forward passes; mean of every output value, logged."""
+        p = self.spec.params
+        log.info("Iteration %d, Testing net (#%d)", self.iter, test_net_id)
+        net = self.test_nets[test_net_id]
+        iterations = p.test_iter[test_net_id]
+        scores: list[tuple[str, np.ndarray]] | None = None
+        loss = f32(0)
+        for i in range(iterations):
+            request = self._requested_action()
+            while request is not SolverAction.NONE:
+                if request is SolverAction.SNAPSHOT:
+                    self.snapshot()
+                elif request is SolverAction.STOP:
+                    self.requested_early_exit = True
+                request = self._requested_action()
+            if self.requested_early_exit:
+                break
+            with torch.no_grad():
+                self._run(net, self.test_feed, test_net_id, i)
+                iteration_loss = f32(net.loss().item()) if net.loss_weights else f32(0)
+            if p.test_compute_loss:
+                loss = f32(loss + iteration_loss)
+            values = self._output_values(net)
+            scores = values if scores is None else [(name, total + value) for (name, total), (_, value) in
+                                                     zip(scores, values)]
+        if self.requested_early_exit:
+            log.info("Test interrupted.")
+            return
+        if p.test_compute_loss:
+            log.info("Test loss: %s", cpp_float(f32(loss / f32(iterations))))
+        means = [(name, (total / f32(iterations)).astype(np.float32)) for name, total in scores or []]
+        self._log_outputs(net, "Test", means)
+        self.test_scores[test_net_id] = [(name, float(v)) for name, values in means for v in values]
+
+    # --- snapshots ------------------------------------------------------------------------------------------
+
+    def _snapshot_filename(self, extension: str) -> str:
+        return f"{self.spec.snapshot_prefix}_iter_{self.iter}{extension}"
+
+    def snapshot(self) -> SnapshotFiles:
+        """Caffe's Snapshot: ``<prefix>_iter_<iter>.caffemodel`` (weights, plus the diffs with
+        ``snapshot_diff``), the side file and ``.solverstate``, each written atomically."""
+        model_filename = self._snapshot_filename(".caffemodel")
+        log.info("Snapshotting to binary proto file %s", model_filename)
+        layers = to_caffe_layers(self.net)
+        write_diff = self.spec.params.snapshot_diff
+        if write_diff:
+            self._attach_diffs(layers)
+        write_caffemodel(model_filename, layers, name=self.net.name or None, write_diff=write_diff)
+        state_filename = self._snapshot_filename(".solverstate")
+        side_filename = resume_state_path(state_filename)
+        write_resume_state(side_filename, self, model_filename)
+        log.info("Snapshotting solver state to binary proto file %s", state_filename)
+        history = [h.detach().to("cpu", torch.float32) for h in self.history]
+        write_solverstate(state_filename, SolverState(iter=self.iter, learned_net=model_filename, history=history,
+                                                      current_step=self.current_step))
+        return SnapshotFiles(model_filename, state_filename, side_filename)
+
+    def _attach_diffs(self, layers) -> None:
+        """Caffe's diffs at snapshot time: the last update values (ApplyUpdate leaves them there), or zeros."""
+        diffs = {id(info.parameter): diff for info, diff in zip(self.learnable, self._diffs or [])}
+        for layer, net_layer in zip(layers, self.net.layers):
+            layer.diffs = [diffs[id(blob)].detach().cpu().float().numpy() if id(blob) in diffs
+                           else np.zeros(tuple(blob.shape), np.float32) for blob in net_layer.blobs]
+
+    def restore(self, state_file: str | os.PathLike) -> None:
+        """Caffe's Restore of a ``.solverstate`` (written by Caffe or by this solver): iteration, weights
+        (``learned_net``, resolved against the current directory as Caffe does), ``current_step``, history;
+        then the side file when there is one."""
+        path = os.fspath(state_file)
+        if path.endswith(".h5"):
+            raise SolverError(f"{path}: HDF5 solver states are not supported (only BINARYPROTO .solverstate)")
+        state = read_solverstate(path)
+        if len(state.history) != len(self.history):
+            raise SolverError(f"{path}: Incorrect length of history blobs: the file has {len(state.history)}, the "
+                              f"{self.spec.type_name} solver of net '{self.net.name}' keeps {len(self.history)} "
+                              f"({self.rule.histories} per learnable parameter, {len(self.learnable)} parameters)")
+        for i, (history, saved) in enumerate(zip(self.history, state.history)):
+            info = self.learnable[i % len(self.learnable)]
+            shape = tuple(history.shape)
+            if saved.shape != shape and saved.shape != (1,) * (4 - len(shape)) + shape:
+                raise SolverError(f"{path}: history blob {i} has the shape {list(saved.shape)}, but parameter "
+                                  f"{info.index} of layer '{info.layer}' has the shape {list(shape)}")
+        if state.learned_net:
+            if not os.path.isfile(state.learned_net):
+                raise SolverError(f"{path}: its learned_net '{state.learned_net}' does not exist (Caffe resolves it "
+                                  f"against the current directory, {os.getcwd()})")
+            copy_from(self.net, state.learned_net)
+        self.iter = state.iter
+        self.schedule.current_step = state.current_step
+        log.info("SGDSolver: restoring history")
+        with torch.no_grad():
+            for history, saved in zip(self.history, state.history):
+                history.copy_(torch.from_numpy(np.ascontiguousarray(saved)).reshape(history.shape))
+        side = resume_state_path(path)
+        if os.path.isfile(side):
+            read_resume_state(side, self)
+            log.info("Restored the random-number and data-layer state from %s", side)
+        else:
+            log.info("%s has no %s: random numbers and data layers start afresh (as in Caffe)", path, side)

@@ -1,0 +1,173 @@
+"""The snapshot's side file: what exact resumption needs beyond Caffe's ``.solverstate``.
+
+Caffe's SolverState holds the iteration, the weights file, the history blobs and ``current_step``; a resumed
+Caffe run draws different random numbers and restarts its data readers. To make N + N iterations equal 2N bit
+for bit, every snapshot ``<prefix>_iter_<N>.solverstate`` gets a JSON companion ``<prefix>_iter_<N>.resume.json``
+(written atomically, before the ``.solverstate``), read back by ``Solver.restore`` when present::
+
+    {
+      "format": "msfnet-caffe resume state", "version": 1,
+      "iter": N, "learned_net": "<prefix>_iter_N.caffemodel",
+      "rng": {
+        "torch": "<base64 of torch.get_rng_state()>",
+        "torch_cuda": "<base64 of torch.cuda.get_rng_state(device)>" | null,
+        "numpy": {"keys": "<base64 of the 624 little-endian uint32 words>", "pos": int,
+                  "has_gauss": int, "cached_gaussian": float},
+        "python": [version, [625 ints], gauss_next]
+      },
+      "nets": {
+        "train" | "test#<i>": {
+          "generators": {"<layer>": "<base64 of Generator.get_state()>"},   one entry per distinct generator
+          "data": {"<layer>": <layer.data_state()>}                           layers with data_state/load_data_state
+        }
+      }
+    }
+
+A layer takes part in the data-state protocol by having both ``data_state() -> dict`` (JSON-serialisable) and
+``load_data_state(state: dict)``. A real Caffe ``.solverstate`` has no side file: the run then continues with
+fresh random and data state, as Caffe's would (logged).
+"""
+from __future__ import annotations
+
+import base64
+import json
+import logging
+import random
+
+import numpy as np
+import torch
+
+from msfnet_caffe.caffemodel import _atomic_write
+
+__all__ = ["FORMAT", "VERSION", "ResumeStateError", "read_resume_state", "resume_state_path", "write_resume_state"]
+
+log = logging.getLogger("msfnet_caffe.solver")
+
+FORMAT = "msfnet-caffe resume state"
+VERSION = 1
+
+
+class ResumeStateError(ValueError):
+    """A side file that cannot be used; the message starts with its path."""
+
+
+def resume_state_path(solverstate: str) -> str:
+    """``x.solverstate`` → ``x.resume.json`` (any other name: the name + ``.resume.json``)."""
+    base = solverstate[: -len(".solverstate")] if solverstate.endswith(".solverstate") else solverstate
+    return base + ".resume.json"
+
+
+def _encode(state: torch.Tensor) -> str:
+    return base64.b64encode(state.cpu().numpy().tobytes()).decode("ascii")
+
+
+def _decode(text: str) -> torch.Tensor:
+    return torch.frombuffer(bytearray(base64.b64decode(text)), dtype=torch.uint8)
+
+
+def _has_data_state(layer) -> bool:
+    return callable(getattr(layer, "data_state", None)) and callable(getattr(layer, "load_data_state", None))
+
+
+def _net_state(net) -> dict:
+    generators: dict[str, str] = {}
+    data: dict[str, dict] = {}
+    seen: set[int] = set()
+    for name, layer in zip(net.layer_names, net.layers):
+        generator = layer.generator
+        if generator is not None and id(generator) not in seen:
+            seen.add(id(generator))
+            generators[name] = _encode(generator.get_state())
+        if _has_data_state(layer):
+            data[name] = layer.data_state()
+    return {"generators": generators, "data": data}
+
+
+def _nets(solver) -> dict:
+    return {"train": solver.net, **{f"test#{i}": net for i, net in enumerate(solver.test_nets)}}
+
+
+def write_resume_state(path: str, solver, learned_net: str) -> None:
+    """Writes the side file of ``solver`` (its ``iter``, ``net``, ``test_nets``, ``device``) atomically."""
+    numpy_state = np.random.get_state()
+    python_state = random.getstate()
+    cuda = solver.device.type == "cuda"
+    state = {
+        "format": FORMAT,
+        "version": VERSION,
+        "iter": solver.iter,
+        "learned_net": learned_net,
+        "rng": {
+            "torch": _encode(torch.get_rng_state()),
+            "torch_cuda": _encode(torch.cuda.get_rng_state(solver.device)) if cuda else None,
+            "numpy": {"keys": base64.b64encode(numpy_state[1].astype("<u4").tobytes()).decode("ascii"),
+                      "pos": int(numpy_state[2]), "has_gauss": int(numpy_state[3]),
+                      "cached_gaussian": float(numpy_state[4])},
+            "python": [python_state[0], list(python_state[1]), python_state[2]],
+        },
+        "nets": {key: _net_state(net) for key, net in _nets(solver).items()},
+    }
+    try:
+        text = json.dumps(state, allow_nan=False)
+    except (TypeError, ValueError) as error:
+        raise ResumeStateError(f"{path}: a layer's data_state() is not JSON-serialisable: {error}") from None
+    _atomic_write(path, [text.encode("utf-8")])
+
+
+def read_resume_state(path: str, solver) -> None:
+    """Restores the RNGs and the data layers' state of ``solver`` from its side file (after the
+    ``.solverstate``: the iteration must agree)."""
+    try:
+        with open(path, encoding="utf-8") as file:
+            state = json.load(file)
+    except json.JSONDecodeError as error:
+        raise ResumeStateError(f"{path}: not a resume state file ({error})") from None
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        raise ResumeStateError(f"{path}: not a resume state file (no \"format\": \"{FORMAT}\")")
+    if state.get("version") != VERSION:
+        raise ResumeStateError(f"{path}: resume state version {state.get('version')!r}, this program reads "
+                               f"version {VERSION}")
+    if state["iter"] != solver.iter:
+        raise ResumeStateError(f"{path}: written at iteration {state['iter']}, but the solver state is at "
+                               f"iteration {solver.iter}")
+    try:
+        rng = state["rng"]
+        torch.set_rng_state(_decode(rng["torch"]))
+        if rng["torch_cuda"] is not None and solver.device.type == "cuda":
+            torch.cuda.set_rng_state(_decode(rng["torch_cuda"]), solver.device)
+        numpy_state = rng["numpy"]
+        keys = np.frombuffer(base64.b64decode(numpy_state["keys"]), dtype="<u4").astype(np.uint32)
+        np.random.set_state(("MT19937", keys, numpy_state["pos"], numpy_state["has_gauss"],
+                             numpy_state["cached_gaussian"]))
+        version, internal, gauss_next = rng["python"]
+        random.setstate((version, tuple(internal), gauss_next))
+        nets = state["nets"]
+    except (KeyError, TypeError, ValueError, RuntimeError) as error:
+        raise ResumeStateError(f"{path}: damaged random-number state ({type(error).__name__}: {error})") from None
+    for key, net in _nets(solver).items():
+        _restore_net(path, key, net, nets.get(key))
+
+
+def _restore_net(path: str, key: str, net, saved: dict | None) -> None:
+    if saved is None:
+        log.warning("%s: no state for net %s: its generators and data layers start afresh", path, key)
+        return
+    layers = dict(zip(net.layer_names, net.layers))
+    for name, encoded in saved.get("generators", {}).items():
+        layer = layers.get(name)
+        if layer is None or layer.generator is None:
+            log.warning("%s: net %s has no layer '%s' with a generator: its saved generator state is ignored",
+                        path, key, name)
+            continue
+        layer.generator.set_state(_decode(encoded))
+    data = saved.get("data", {})
+    for name, layer in layers.items():
+        if not _has_data_state(layer):
+            continue
+        if name not in data:
+            log.warning("%s: no data state for layer '%s' of net %s: it starts afresh", path, name, key)
+            continue
+        layer.load_data_state(data[name])
+    for name in data:
+        if name not in layers or not _has_data_state(layers[name]):
+            log.warning("%s: net %s has no data layer '%s': its saved data state is ignored", path, key, name)

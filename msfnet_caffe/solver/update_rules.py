@@ -1,0 +1,172 @@
+"""Caffe's update rules (``ComputeUpdateValue`` of SGDSolver and its subclasses), op for op in float32.
+
+Each rule turns the regularised gradient ``g`` of one learnable parameter into the value the Net subtracts
+(``w −= update``), with ``lr = rate · lr_mult`` (the local rate) and its history blobs ``h``:
+
+- **SGD**: h = momentum·h + lr·g; update = h.
+- **Nesterov**: h' = momentum·h + lr·g; update = (1 + momentum)·h' − momentum·h.
+- **AdaGrad**: h += g²; update = lr · g / (sqrt(h) + delta). momentum must be 0.
+- **RMSProp**: h = rms_decay·h + (1 − rms_decay)·g²; update = lr · g / (sqrt(h) + delta). momentum must be 0.
+- **AdaDelta** (h₁ gradients, h₂ updates; momentum is the decay): h₁ = m·h₁ + (1 − m)·g²;
+  u = g · sqrt((h₂ + delta) / (h₁ + delta)); h₂ = m·h₂ + (1 − m)·u²; update = lr·u.
+- **Adam** (h₁ = m, h₂ = v, β₁ = momentum, β₂ = momentum2, t = iter + 1): m = β₁·m + (1 − β₁)·g;
+  v = β₂·v + (1 − β₂)·g²; update = lr · sqrt(1 − β₂ᵗ) / (1 − β₁ᵗ) · m / (sqrt(v) + delta), the correction
+  computed in double and rounded to float32 (``pow(float, int)`` is a double in C++). delta sits outside the
+  square root and is not bias-corrected (unlike ``torch.optim.Adam``).
+
+The arithmetic follows Caffe's CPU code: ``caffe_cpu_axpby(a, x, b, y)`` is ``sscal`` then ``saxpy``, i.e.
+fl(fl(b·y) + fl(a·x)) with every product rounded (no fused multiply-add); the constants (1 − β₁, 1 + momentum,
+…) are float32 values. History blobs are ordered as Caffe's ``history_``: the first history of every
+parameter, then (AdaDelta, Adam) the second of every parameter — the order of a ``.solverstate``.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import ClassVar
+
+import numpy as np
+import torch
+
+from msfnet_caffe.proto import Params, SchemaError
+
+__all__ = ["UPDATE_RULES", "AdaDelta", "AdaGrad", "Adam", "Nesterov", "RMSProp", "SGD", "UpdateRule"]
+
+
+def _f32(value) -> float:
+    """``value`` rounded to float32, as a Python float (a scalar torch multiplies float32 tensors by exactly)."""
+    return float(np.float32(value))
+
+
+def _sqrt(x: torch.Tensor) -> torch.Tensor:
+    """Correctly rounded square root (Caffe's ``caffe_powx(x, 0.5)``, glibc's powf): torch's float32 CPU sqrt
+    is not (1 ulp off for about 0.7 % of inputs with AVX-512); the float64 root rounded to float32 is."""
+    return torch.sqrt(x.to(torch.float64)).to(x.dtype)
+
+
+def _axpby(alpha: float, x: torch.Tensor, beta: float, y: torch.Tensor) -> torch.Tensor:
+    """Caffe's ``caffe_cpu_axpby`` in place on ``y``: y = fl(fl(beta·y) + fl(alpha·x))."""
+    return y.mul_(beta).add_(x * alpha)
+
+
+def _require_zero_momentum(params: Params, type_name: str) -> None:
+    if params.momentum != 0:
+        raise SchemaError(params.location_of("momentum"), f"Momentum cannot be used with {type_name} (momentum "
+                                                          f"{params.momentum:g}; Caffe CHECKs that it is 0)")
+
+
+class UpdateRule:
+    """Base class: the history blobs of one solver type and its ``ComputeUpdateValue``.
+
+    Subclasses declare ``type_name`` (SolverParameter.type), ``histories`` (history blobs per parameter) and
+    ``uses`` (the SolverParameter fields the rule reads, for the ignored-field warnings), and may override
+    :meth:`check` for Caffe's constructor CHECKs.
+    """
+
+    type_name: ClassVar[str] = ""
+    histories: ClassVar[int] = 1
+    uses: ClassVar[frozenset[str]] = frozenset()
+
+    def __init__(self, params: Params, parameters: Sequence[torch.Tensor]):
+        self.momentum = _f32(params.momentum)
+        self.delta = _f32(params.delta)
+        self.count = len(parameters)
+        self.history: list[torch.Tensor] = [torch.zeros_like(p, memory_format=torch.contiguous_format).detach()
+                                            for _ in range(self.histories) for p in parameters]
+
+    @classmethod
+    def check(cls, params: Params) -> None:
+        """Caffe's CHECKs of this solver type (SchemaError at the offending field)."""
+
+    def update_value(self, index: int, diff: torch.Tensor, local_rate: float, iteration: int) -> torch.Tensor:
+        """The update of parameter ``index`` (to subtract) from its regularised gradient ``diff``."""
+        raise NotImplementedError
+
+
+class SGD(UpdateRule):
+    type_name = "SGD"
+    uses = frozenset({"momentum"})
+
+    def update_value(self, index, diff, local_rate, iteration):
+        return _axpby(local_rate, diff, self.momentum, self.history[index])
+
+
+class Nesterov(UpdateRule):
+    type_name = "Nesterov"
+    uses = frozenset({"momentum"})
+
+    def update_value(self, index, diff, local_rate, iteration):
+        previous = self.history[index].clone()
+        history = _axpby(local_rate, diff, self.momentum, self.history[index])
+        return _axpby(_f32(np.float32(1) + np.float32(self.momentum)), history, -self.momentum, previous)
+
+
+class AdaGrad(UpdateRule):
+    type_name = "AdaGrad"
+    uses = frozenset({"delta"})
+
+    @classmethod
+    def check(cls, params):
+        _require_zero_momentum(params, cls.type_name)
+
+    def update_value(self, index, diff, local_rate, iteration):
+        history = self.history[index].add_(diff * diff)
+        return (diff / (_sqrt(history) + self.delta)) * local_rate
+
+
+class RMSProp(UpdateRule):
+    type_name = "RMSProp"
+    uses = frozenset({"delta", "rms_decay"})
+
+    def __init__(self, params, parameters):
+        super().__init__(params, parameters)
+        self.rms_decay = _f32(params.rms_decay)
+
+    @classmethod
+    def check(cls, params):
+        _require_zero_momentum(params, cls.type_name)
+        if not 0 <= params.rms_decay < 1:
+            raise SchemaError(params.location_of("rms_decay"), f"rms_decay should lie between 0 and 1, got "
+                                                               f"{params.rms_decay:g}")
+
+    def update_value(self, index, diff, local_rate, iteration):
+        keep = _f32(np.float32(1) - np.float32(self.rms_decay))
+        history = _axpby(keep, diff * diff, self.rms_decay, self.history[index])
+        return (diff / (_sqrt(history) + self.delta)) * local_rate
+
+
+class AdaDelta(UpdateRule):
+    type_name = "AdaDelta"
+    histories = 2
+    uses = frozenset({"momentum", "delta"})
+
+    def update_value(self, index, diff, local_rate, iteration):
+        keep = _f32(np.float32(1) - np.float32(self.momentum))
+        gradients = _axpby(keep, diff * diff, self.momentum, self.history[index])
+        updates = self.history[self.count + index]
+        step = diff * _sqrt((updates + self.delta) / (gradients + self.delta))
+        _axpby(keep, step * step, self.momentum, updates)
+        return step * local_rate
+
+
+class Adam(UpdateRule):
+    type_name = "Adam"
+    histories = 2
+    uses = frozenset({"momentum", "momentum2", "delta"})
+
+    def __init__(self, params, parameters):
+        super().__init__(params, parameters)
+        self.momentum2 = _f32(params.momentum2)
+
+    def update_value(self, index, diff, local_rate, iteration):
+        beta1, beta2 = self.momentum, self.momentum2
+        t = iteration + 1
+        correction = np.float32(math.sqrt(1.0 - beta2 ** t) / (1.0 - beta1 ** t))
+        m = _axpby(_f32(np.float32(1) - np.float32(beta1)), diff, beta1, self.history[index])
+        v = _axpby(_f32(np.float32(1) - np.float32(beta2)), diff * diff, beta2, self.history[self.count + index])
+        return (m / (_sqrt(v) + self.delta)) * _f32(np.float32(local_rate) * correction)
+
+
+# SolverParameter.type -> rule (Caffe's SolverRegistry).
+UPDATE_RULES: dict[str, type[UpdateRule]] = {cls.type_name: cls for cls in
+                                             (SGD, Nesterov, AdaGrad, RMSProp, AdaDelta, Adam)}

@@ -1,0 +1,252 @@
+"""``msfnet-caffe train``: Caffe's ``caffe train`` on the :class:`~msfnet_caffe.solver.Solver`.
+
+``train(solver, weights=..., snapshot=..., gpu=...)`` does what ``tools/caffe.cpp``'s ``train()`` does:
+
+- ``--snapshot`` and ``--weights`` together are an error ("Give a snapshot to resume training or weights to
+  finetune but not both."); ``--weights a,b`` (or the solver's own ``weights`` fields, unless ``--snapshot`` or
+  ``--weights`` is given) copies each file into the nets by layer name;
+- the device: ``--gpu N``, ``--gpu all``, ``--gpu cpu``; without ``--gpu`` the solver file's ``solver_mode: GPU``
+  / ``device_id`` when it sets solver_mode, else the CPU (:func:`~msfnet_caffe.solver.select_device`);
+- SIGINT and SIGHUP request ``sigint_effect`` (default ``stop``: the solver stops after the current iteration
+  and, with ``snapshot_after_train``, snapshots) and ``sighup_effect`` (default ``snapshot``: snapshot and go on);
+  ``none`` ignores the signal. As in Caffe's SignalHandler the handler only sets a flag that the solver polls;
+- ``--snapshot X.solverstate`` restores (weights, history, iteration, and the side file's RNG / data state);
+- then ``Solve()``, logging ``Starting Optimization`` and ``Optimization Done.``.
+
+Logging: every ``msfnet_caffe`` logger at INFO goes to stderr in glog's format,
+``I0102 15:04:05.123456 12345 core.py:301] Iteration 20, lr = 0.0001`` (level letter, month-day, time, thread
+id, source file:line; the message text is Caffe's). ``quiet`` shows warnings and errors only.
+
+Progress line: ``[iter 1200/350000 0.3%] 3.21 iter/s, ETA 1d 06:12:40, loss 0.123`` on stderr, redrawn in place
+(at most every 0.2 s) when stderr is a terminal; ``progress=True`` forces it elsewhere, as a plain line at most
+every 2 s plus the last one; ``progress=False`` turns it off. Log lines clear it first, so they never mix.
+"""
+from __future__ import annotations
+
+import datetime
+import logging
+import signal
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from contextlib import contextmanager
+from typing import TextIO
+
+import torch
+
+from msfnet_caffe.solver import Solver, SolverAction, SolverError, read_solver_parameter, select_device
+
+__all__ = ["EFFECTS", "GlogFormatter", "ProgressLine", "SignalHandler", "train"]
+
+log = logging.getLogger("msfnet_caffe.train")
+
+# caffe.cpp's -sigint_effect / -sighup_effect values.
+EFFECTS = {"stop": SolverAction.STOP, "snapshot": SolverAction.SNAPSHOT, "none": SolverAction.NONE}
+
+
+class GlogFormatter(logging.Formatter):
+    """glog's line prefix: ``Lmmdd hh:mm:ss.uuuuuu TTTTT file:line] message``."""
+
+    _LETTERS = {logging.DEBUG: "I", logging.INFO: "I", logging.WARNING: "W", logging.ERROR: "E",
+                logging.CRITICAL: "F"}
+
+    def format(self, record: logging.LogRecord) -> str:
+        when = datetime.datetime.fromtimestamp(record.created)
+        letter = self._LETTERS.get(record.levelno, "I")
+        prefix = (f"{letter}{when:%m%d %H:%M:%S}.{when.microsecond:06d} {threading.get_native_id():>5} "
+                  f"{record.filename}:{record.lineno}] ")
+        text = prefix + record.getMessage()
+        if record.exc_info:
+            text += "\n" + self.formatException(record.exc_info)
+        return text
+
+
+def _duration(seconds: float) -> str:
+    """``H:MM:SS``, with ``Dd `` in front beyond a day."""
+    seconds = int(round(seconds))
+    days, rest = divmod(seconds, 86400)
+    hours, rest = divmod(rest, 3600)
+    minutes, secs = divmod(rest, 60)
+    clock = f"{hours:02d}:{minutes:02d}:{secs:02d}" if days else f"{hours}:{minutes:02d}:{secs:02d}"
+    return f"{days}d {clock}" if days else clock
+
+
+class ProgressLine:
+    """The progress line (see the module docstring): rate over this run, ETA to ``max_iter``."""
+
+    def __init__(self, stream: TextIO, max_iter: int, *, in_place: bool, min_interval: float | None = None):
+        self.stream = stream
+        self.max_iter = max_iter
+        self.in_place = in_place
+        self.min_interval = min_interval if min_interval is not None else (0.2 if in_place else 2.0)
+        self._start: tuple[float, int] | None = None
+        self._shown = ""
+        self._last_draw = float("-inf")
+
+    def start(self, iteration: int) -> None:
+        self._start = (time.perf_counter(), iteration)
+
+    def text(self, iteration: int, loss: float, now: float) -> str:
+        started, first = self._start if self._start is not None else (now, iteration)
+        elapsed = now - started
+        done = iteration - first
+        rate = done / elapsed if elapsed > 0 else 0.0
+        remaining = max(self.max_iter - iteration, 0)
+        eta = _duration(remaining / rate) if rate > 0 else "?"
+        percent = 100.0 * iteration / self.max_iter if self.max_iter else 100.0
+        return (f"[iter {iteration}/{self.max_iter} {percent:.1f}%] {rate:.3g} iter/s, ETA {eta}, "
+                f"loss {float(loss):.6g}")
+
+    def update(self, solver: Solver, *, force: bool = False) -> None:
+        now = time.perf_counter()
+        if not force and now - self._last_draw < self.min_interval:
+            return
+        self._last_draw = now
+        self._shown = self.text(solver.iter, solver.smoothed_loss, now)
+        if self.in_place:
+            self.stream.write("\r\x1b[K" + self._shown)
+        else:
+            self.stream.write(self._shown + "\n")
+        self.stream.flush()
+
+    def clear(self) -> None:
+        """Erases the line drawn in place (before a log line)."""
+        if self.in_place and self._shown:
+            self.stream.write("\r\x1b[K")
+
+    def redraw(self) -> None:
+        if self.in_place and self._shown:
+            self.stream.write(self._shown)
+            self.stream.flush()
+
+    def close(self) -> None:
+        if self.in_place and self._shown:
+            self.stream.write("\n")
+            self.stream.flush()
+        self._shown = ""
+
+
+class _ProgressAwareHandler(logging.StreamHandler):
+    """A log handler that clears the progress line before each record and redraws it after."""
+
+    def __init__(self, stream: TextIO, progress: ProgressLine | None):
+        super().__init__(stream)
+        self.progress = progress
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if self.progress is not None:
+            self.progress.clear()
+        super().emit(record)
+        if self.progress is not None:
+            self.progress.redraw()
+
+
+class SignalHandler:
+    """Caffe's SignalHandler: SIGINT / SIGHUP only set a flag; :meth:`check` (the solver's action request)
+    returns the effect of a pending signal (SIGHUP first, as Caffe) and clears it. A context manager that
+    installs its handlers and puts the previous ones back (signals can only be handled on the main thread;
+    elsewhere nothing is installed and a warning is logged)."""
+
+    def __init__(self, sigint_effect: str = "stop", sighup_effect: str = "snapshot"):
+        for name, effect in (("sigint_effect", sigint_effect), ("sighup_effect", sighup_effect)):
+            if effect not in EFFECTS:
+                raise ValueError(f"Invalid signal effect \"{effect}\" was specified for {name} (known: "
+                                 f"{', '.join(EFFECTS)})")
+        self.effects = {signal.SIGINT: EFFECTS[sigint_effect]}
+        if hasattr(signal, "SIGHUP"):
+            self.effects[signal.SIGHUP] = EFFECTS[sighup_effect]
+        self._pending: set[int] = set()
+        self._previous: dict[int, object] = {}
+
+    def _handle(self, signum, frame) -> None:
+        self._pending.add(signum)
+
+    def check(self) -> SolverAction:
+        for signum in (getattr(signal, "SIGHUP", None), signal.SIGINT):
+            if signum in self._pending:
+                self._pending.discard(signum)
+                return self.effects[signum]
+        return SolverAction.NONE
+
+    def __enter__(self) -> "SignalHandler":
+        if threading.current_thread() is not threading.main_thread():
+            log.warning("not on the main thread: SIGINT / SIGHUP keep their default behaviour")
+            return self
+        for signum in self.effects:
+            self._previous[signum] = signal.signal(signum, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for signum, previous in self._previous.items():
+            signal.signal(signum, previous)
+        self._previous.clear()
+
+
+@contextmanager
+def _logging_to(stream: TextIO, progress: ProgressLine | None, quiet: bool):
+    """Routes the ``msfnet_caffe`` loggers to ``stream`` in glog's format for the duration of a run."""
+    root = logging.getLogger("msfnet_caffe")
+    handler = _ProgressAwareHandler(stream, progress)
+    handler.setFormatter(GlogFormatter())
+    previous_level = root.level
+    root.addHandler(handler)
+    root.setLevel(logging.WARNING if quiet else logging.INFO)
+    try:
+        yield
+    finally:
+        root.removeHandler(handler)
+        root.setLevel(previous_level)
+
+
+def _device_lines(device: torch.device) -> None:
+    if device.type == "cpu":
+        log.info("Use CPU.")
+    else:
+        log.info("Using GPUs %d", device.index)
+        log.info("GPU %d: %s", device.index, torch.cuda.get_device_name(device))
+
+
+def train(solver: str, *, weights: Sequence[str] = (), snapshot: str | None = None, gpu: str | None = None,
+          sigint_effect: str = "stop", sighup_effect: str = "snapshot", progress: bool | None = None,
+          quiet: bool = False, stream: TextIO | None = None) -> Solver:
+    """Runs ``caffe train`` (see the module docstring) and returns the solver after ``Solve()``.
+
+    ``weights``: weights files (each may be a comma-separated list); ``snapshot``: a ``.solverstate`` to resume;
+    ``gpu``: the ``--gpu`` value; ``progress``: None = only on a terminal; ``stream``: where the log and the
+    progress line go (default stderr).
+    """
+    stream = stream if stream is not None else sys.stderr
+    if snapshot and weights:
+        raise SolverError("Give a snapshot to resume training or weights to finetune but not both.")
+    handler = SignalHandler(sigint_effect, sighup_effect)
+    in_place = stream.isatty() if hasattr(stream, "isatty") else False
+    show_progress = in_place if progress is None else progress
+    line = None
+    with _logging_to(stream, None, quiet):
+        spec = read_solver_parameter(solver)
+        device = select_device(gpu, spec)
+        _device_lines(device)
+        model = Solver(spec, device=device, weights=[] if snapshot or weights else None)
+        if show_progress:
+            line = ProgressLine(stream, spec.params.max_iter, in_place=in_place)
+            model.callbacks.append(line.update)
+    with _logging_to(stream, line, quiet), handler:
+        model.action_request = handler.check
+        if snapshot:
+            log.info("Resuming from %s", snapshot)
+            model.restore(snapshot)
+        elif weights:
+            model.load_weights(weights)
+        log.info("Starting Optimization")
+        try:
+            if line is not None:
+                line.start(model.iter)
+            model.solve()
+            if line is not None:
+                line.update(model, force=True)
+        finally:
+            if line is not None:
+                line.close()
+        log.info("Optimization Done.")
+    return model
