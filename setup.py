@@ -30,7 +30,7 @@ setup(
     packages=find_packages(include=["msfnet_caffe", "msfnet_caffe.*"]),
     python_requires=">=3.10",
     install_requires=["torch>=2.4", "numpy", "opencv-python-headless"],
-    extras_require={"test": ["pytest"]},
+    extras_require={"test": ["pytest", "matplotlib"], "plot": ["matplotlib"]},
     ext_modules=[
         CppExtension(
             "msfnet_caffe._C",

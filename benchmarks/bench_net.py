@@ -193,10 +193,12 @@ def main() -> None:
         train.zero_grad(set_to_none=True)
         direct(feeds).backward()
 
+    # Forward timings first: the first passes after a training step run slower (the allocator's state after
+    # the backward's frees), which would otherwise land in the forward figure.
     net_forward()
+    forward_times = timed(net_forward, args.repeats)
     net_step()
     direct_step()
-    forward_times = timed(net_forward, args.repeats)
     net_times, direct_times = [], []
     for _ in range(args.repeats):  # alternate, so slow drifts of the machine load hit both
         net_times += timed(net_step, 1)

@@ -24,6 +24,9 @@ Forward FLOPs (:func:`layer_flops`), one multiply-add counted as 2, biases and p
 A file that cannot be used (missing, prototxt syntax or schema error, layer error, unreadable or unfitting
 weights) prints one line ``msfnet-caffe: error: ...`` to stderr, without a traceback, and returns 1; usage
 errors exit with argparse's code 2. ``-v`` shows the net's INFO log (Caffe's setup lines) on stderr.
+
+``msfnet-caffe train --solver S.prototxt [--weights W[,W2]] [--snapshot X.solverstate] [--gpu N|all|cpu]`` is
+Caffe's ``caffe train``; its logic is in :mod:`msfnet_caffe.train`.
 """
 from __future__ import annotations
 
@@ -149,8 +152,108 @@ def _add_draw_command(commands) -> None:
     draw.set_defaults(run=_cmd_draw)
 
 
+def _cmd_train(args: argparse.Namespace, out) -> None:
+    from msfnet_caffe.train import train
+
+    train(str(_require_file(args.solver, "solver")), weights=[args.weights] if args.weights else [],
+          snapshot=str(_require_file(args.snapshot, "solver state")) if args.snapshot else None, gpu=args.gpu,
+          sigint_effect=args.sigint_effect, sighup_effect=args.sighup_effect, progress=args.progress,
+          quiet=args.quiet)
+
+
+def _add_train_command(commands) -> None:
+    from msfnet_caffe.train import EFFECTS
+
+    train = commands.add_parser("train", help="train a net with a Caffe solver (as caffe train)",
+                                description="Train as Caffe's 'caffe train' does: Caffe's log lines on stderr, "
+                                            "snapshots as <prefix>_iter_<N>.caffemodel / .solverstate, SIGINT "
+                                            "stops (and snapshots), SIGHUP snapshots.")
+    train.add_argument("--solver", required=True, metavar="S.prototxt", help="the solver definition")
+    train.add_argument("--weights", metavar="W.caffemodel[,W2]",
+                       help="weights to fine-tune from (by layer name; comma-separated for several)")
+    train.add_argument("--snapshot", metavar="X.solverstate", help="resume training from this solver state")
+    train.add_argument("--gpu", metavar="N|all|cpu",
+                       help="device: a CUDA id, all, or cpu (default: the solver's solver_mode / device_id, "
+                            "else the CPU)")
+    train.add_argument("--sigint_effect", "--sigint-effect", choices=list(EFFECTS), default="stop",
+                       help="what SIGINT (Ctrl-C) does (default: stop)")
+    train.add_argument("--sighup_effect", "--sighup-effect", choices=list(EFFECTS), default="snapshot",
+                       help="what SIGHUP does (default: snapshot)")
+    train.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                       help="show the progress line (iter/s, ETA) on stderr (default: only on a terminal)")
+    train.add_argument("-q", "--quiet", action="store_true", help="log warnings and errors only")
+    train.set_defaults(run=_cmd_train)
+
+
+def _cmd_time(args: argparse.Namespace, out) -> None:
+    from msfnet_caffe.net import Net
+    from msfnet_caffe.net_io import copy_from
+    from msfnet_caffe.timing import format_report, time_net
+
+    model = _require_file(args.model, "model")
+    weights = _require_file(args.weights, "weights") if args.weights else None
+    if args.iterations < 1:
+        raise _Failure(f"--iterations must be at least 1, got {args.iterations}")
+    net = Net(model, args.phase)
+    if weights is not None:
+        copy_from(net, weights)
+    import torch
+
+    print(f"Net '{net.name}' ({net.phase.name}): {len(net.layers)} layers, {torch.get_num_threads()} threads",
+          file=out)
+    report = time_net(net, args.iterations, log=lambda line: print(line, file=out, flush=True))
+    for line in format_report(report, args.sort):
+        print(line, file=out)
+
+
+def _add_time_command(commands) -> None:
+    timing = commands.add_parser("time", help="time a net's forward and backward passes layer by layer, as caffe time",
+                                 description="Benchmark a net as 'caffe time': one warm-up, then per iteration the "
+                                             "forward-backward time, then every layer's average forward and "
+                                             "backward time and the totals. Input blobs get random values.")
+    timing.add_argument("--model", required=True, metavar="NET.prototxt", help="the net definition")
+    timing.add_argument("--iterations", type=int, default=50, help="timed iterations (default: 50, as Caffe)")
+    timing.add_argument("--phase", type=str.upper, choices=["TRAIN", "TEST"], default="TRAIN",
+                        help="the phase of the net (default: TRAIN, as caffe time)")
+    timing.add_argument("--weights", metavar="W.caffemodel", help="weights to copy in (by layer name)")
+    timing.add_argument("--sort", choices=["time", "net"], default="time",
+                        help="order of the per-layer lines: by forward + backward time (default) or net order")
+    timing.set_defaults(run=_cmd_time)
+
+
+def _cmd_plot_log(args: argparse.Namespace, out) -> None:
+    from msfnet_caffe.training_log import parse_log, plot_log, write_csv
+
+    log_path = _require_file(args.log, "log")
+    prefix = Path(args.out) if args.out else log_path.with_suffix("")
+    if not prefix.parent.is_dir():
+        raise _Failure(f"{prefix.parent}: no such directory for the outputs")
+    log = parse_log(log_path)
+    for kind, table in (("train", log.train), ("test", log.test)):
+        path = write_csv(table, f"{prefix}.{kind}.csv")
+        print(f"{path}: {len(table.rows)} rows, columns {', '.join(table.columns)}", file=out)
+    if not args.no_plot:
+        try:
+            path = plot_log(log, f"{prefix}.png", title=log_path.name)
+        except ImportError as error:
+            raise _Failure(f"{error}; or pass --no-plot for the CSV files only") from None
+        print(f"{path}: loss, learning rate and test outputs over iterations", file=out)
+
+
+def _add_plot_log_command(commands) -> None:
+    plot = commands.add_parser("plot-log", help="parse a Caffe-format training log into CSV and plot it",
+                               description="Parse a training log in Caffe's format (msfnet-caffe train's, or real "
+                                           "Caffe's) into PREFIX.train.csv and PREFIX.test.csv (columns as Caffe's "
+                                           "parse_log.py: NumIters, Seconds, LearningRate, outputs) and plot loss, "
+                                           "learning rate and test outputs to PREFIX.png (needs matplotlib).")
+    plot.add_argument("log", metavar="TRAIN.log", help="the training log")
+    plot.add_argument("--out", metavar="PREFIX", help="output prefix (default: the log's path without suffix)")
+    plot.add_argument("--no-plot", action="store_true", help="write the CSV files only")
+    plot.set_defaults(run=_cmd_plot_log)
+
+
 # Each command adds its subparser and sets ``run`` (a function of the parsed arguments and stdout).
-_COMMAND_ADDERS = [_add_net_command, _add_draw_command]
+_COMMAND_ADDERS = [_add_net_command, _add_draw_command, _add_time_command, _add_plot_log_command, _add_train_command]
 
 
 def _build_parser() -> argparse.ArgumentParser:

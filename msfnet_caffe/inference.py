@@ -1,0 +1,130 @@
+"""Disparity from a stereo pair of any size with a deploy net (``msfnet-caffe infer`` and ``test`` use this).
+
+A deploy net's Input layers fix its size, and MSFNet / DispNetC need heights and widths that are multiples of
+64. :class:`DisparityPredictor` therefore pads each pair at the bottom and the right, by repeating the last row
+and column, up to the next multiples of 64, runs a net built for that size (nets are built once per padded
+size and share one set of weights), and crops the disparity back to the pair's size: the top-left H × W of
+the output. Padding keeps every pixel's disparity in the original pixel units, which resampling (DispNet's
+deploy scales the images to a fixed size and the disparity by the width ratio) would change by interpolation.
+
+The net's two 3-channel fed blobs are the left and the right image, in the order the prototxt declares them;
+its output is the blob ``disp`` (or its only output). Images are (H, W, 3) float32 BGR 0 … 255 as
+:func:`msfnet_caffe.data.formats.read_image` gives them (the deploy nets scale them themselves).
+"""
+from __future__ import annotations
+
+import copy
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from msfnet_caffe.net import Net
+from msfnet_caffe.net_io import copy_from
+from msfnet_caffe.proto import Message, parse_file
+
+__all__ = ["DisparityPredictor", "padded_size", "with_input_shapes"]
+
+MULTIPLE = 64
+
+
+def padded_size(height: int, width: int, multiple: int = MULTIPLE) -> tuple[int, int]:
+    """The smallest (H', W') >= (H, W) with both multiples of ``multiple``."""
+    return -(-height // multiple) * multiple, -(-width // multiple) * multiple
+
+
+def with_input_shapes(message: Message, shapes: dict[str, tuple[int, ...]]) -> Message:
+    """A copy of a NetParameter whose Input layers declare the given top shapes (Caffe's ``net.blobs[b]
+    .reshape(...)`` done on the definition; every other field keeps its file location). Every name in
+    ``shapes`` must be the top of an Input layer with one ``shape`` per top."""
+    message = copy.deepcopy(message)
+    found = set()
+    for layer in message.get_all("layer"):
+        if layer.get("type") != "Input":
+            continue
+        tops = layer.get_all("top")
+        wanted = [top for top in tops if top in shapes]
+        if not wanted:
+            continue
+        declared = layer.get("input_param").get_all("shape") if layer.has("input_param") else []
+        if len(declared) != len(tops):
+            raise ValueError(f"{layer.location}: Input layer {layer.get('name')!r} must declare one shape per top "
+                             f"to be resized")
+        for top, shape in zip(tops, declared):
+            if top in shapes:
+                shape.fields = [f for f in shape.fields if f.name != "dim"]
+                for dim in shapes[top]:
+                    shape.add("dim", int(dim))
+                found.add(top)
+    missing = sorted(set(shapes) - found)
+    if missing:
+        raise ValueError(f"{message.filename}: no Input layer has the top(s) {', '.join(missing)}")
+    return message
+
+
+class DisparityPredictor:
+    """Runs a deploy net with given weights on stereo pairs of any size (see the module docstring)."""
+
+    def __init__(self, model: str | os.PathLike, weights: str | os.PathLike | None, *,
+                 device: str | torch.device = "cpu", allow_random_weights: bool = False):
+        self.model_path = Path(model)
+        if not self.model_path.is_file():
+            raise FileNotFoundError(f"{model}: no such model file")
+        if weights is None and not allow_random_weights:
+            raise ValueError(f"{model}: no weights given (a .caffemodel); an untrained net predicts nothing useful")
+        if weights is not None and not Path(weights).is_file():
+            raise FileNotFoundError(f"{weights}: no such weights file")
+        self.weights = None if weights is None else Path(weights)
+        self.device = torch.device(device)
+        self.message = parse_file(self.model_path)
+        self._nets: dict[tuple[int, int], Net] = {}
+        template = Net(self.message, "TEST", seed=0)
+        images = [name for name, shape in template.fed_blobs.items() if len(shape) == 4 and shape[1] == 3]
+        if len(images) != 2 or len(template.fed_blobs) != 2:
+            raise ValueError(f"{model}: a deploy net needs exactly two fed 3-channel image blobs (left, right), "
+                             f"this one feeds {dict(template.fed_blobs)}")
+        self.left_blob, self.right_blob = images
+        outputs = template.outputs
+        self.output_blob = "disp" if "disp" in outputs else (outputs[0] if len(outputs) == 1 else None)
+        if self.output_blob is None:
+            raise ValueError(f"{model}: no output blob 'disp' and {len(outputs)} outputs {outputs}")
+        if self.weights is not None:
+            copy_from(template, self.weights)
+        self._weights_source = template
+        template_size = template.fed_blobs[self.left_blob][2:]
+        self._nets[tuple(template_size)] = template.to(self.device).eval()
+
+    def net_for(self, height: int, width: int) -> Net:
+        """The net for a padded size (built on first use; its parameters are the loaded ones)."""
+        key = (height, width)
+        if key not in self._nets:
+            shapes = {blob: (1, 3, height, width) for blob in (self.left_blob, self.right_blob)}
+            net = Net(with_input_shapes(self.message, shapes), "TEST", seed=0)
+            source = self._weights_source
+            for name, layer in zip(net.layer_names, net.layers):
+                for target, value in zip(layer.blobs, source.params.get(name, [])):
+                    target.data = value.data  # the same storage: one copy of the weights for every size
+            self._nets[key] = net.to(self.device).eval()
+        return self._nets[key]
+
+    def predict(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        """Disparity (H, W) float32 in pixels for one pair of (H, W, 3) images of the same size."""
+        for name, image in (("left", left), ("right", right)):
+            if image.ndim != 3 or image.shape[2] != 3:
+                raise ValueError(f"the {name} image must be (H, W, 3), got shape {tuple(image.shape)}")
+        if left.shape != right.shape:
+            raise ValueError(f"left and right images differ in size: {left.shape[1]}x{left.shape[0]} and "
+                             f"{right.shape[1]}x{right.shape[0]}")
+        height, width = left.shape[:2]
+        padded = padded_size(height, width)
+        net = self.net_for(*padded)
+
+        def blob(image):
+            array = np.pad(np.asarray(image, dtype=np.float32),
+                           ((0, padded[0] - height), (0, padded[1] - width), (0, 0)), mode="edge")
+            return torch.from_numpy(np.ascontiguousarray(array.transpose(2, 0, 1)))[None].to(self.device)
+
+        with torch.no_grad():
+            out = net(**{self.left_blob: blob(left), self.right_blob: blob(right)})[self.output_blob]
+        return out[0, 0, :height, :width].float().cpu().numpy()
