@@ -308,6 +308,9 @@ class Net(nn.Module):
             if tuple(feeds[name].shape) != shape:
                 raise ValueError(f"net {self.name!r}: blob '{name}' is declared {list(shape)}, fed "
                                  f"{list(feeds[name].shape)}")
+        # Drop the previous pass's values first: holding them while this pass allocates its own would double
+        # the peak memory (Caffe overwrites its blobs in place).
+        self.blobs, self.blob_history = {}, {}
         blobs: dict[str, torch.Tensor] = dict(feeds)
         history: dict[str, list[torch.Tensor]] = {name: [value] for name, value in feeds.items()}
         for layer_index, layer in enumerate(self.layers):

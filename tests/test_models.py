@@ -209,3 +209,14 @@ def test_netspec_refuses_duplicates_and_unknown_bottoms():
         spec.layer("relu", "ReLU", ["nothing"])
     net = Net(spec.to_text(header="tiny"), "TEST")
     assert net.fed_blobs == {"data": (1, 1, 2, 2)}
+
+
+@pytest.mark.parametrize("solver", ["solver_sceneflow.prototxt", "solver_kitti.prototxt"])
+def test_paper_solvers_name_a_net_that_builds(solver, monkeypatch):
+    from msfnet_caffe.solver import read_solver_parameter
+
+    monkeypatch.chdir(PROTOTXT.parent)  # Caffe resolves net paths against the current directory
+    spec = read_solver_parameter(PROTOTXT / solver)
+    phase, level, stages = spec.train_net.net_state(spec.train_net.load())
+    net = Net(spec.train_net.load(), phase, level=level, stages=stages)
+    assert net.name == "msfnet" and net.loss_weights
