@@ -17,6 +17,7 @@ from . import (  # noqa: F401  (each module registers its layer types)
     pooling,
     scale,
     shape_layers,
+    stereo_data,
 )
 from .base import Layer, LayerError, LayerSpec
 from .registry import build_layer, create_layer, register_layer, registered_types
