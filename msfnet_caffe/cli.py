@@ -252,8 +252,194 @@ def _add_plot_log_command(commands) -> None:
     plot.set_defaults(run=_cmd_plot_log)
 
 
+def _cmd_demo(args: argparse.Namespace, out) -> None:
+    from msfnet_caffe.demo import run_demo
+
+    if args.iterations is not None and args.iterations < 1:
+        raise _Failure(f"--iterations must be at least 1, got {args.iterations}")
+    run_demo(iterations=args.iterations, pairs=args.pairs, progress=not args.no_progress)
+
+
+def _add_demo_command(commands) -> None:
+    demo = commands.add_parser("demo", help="the main job: train MSFNet on the synthetic set on the CPU and "
+                                            "evaluate it against the untrained net and StereoSGBM",
+                               description="Generate data/synthetic if needed, train MSFNet with "
+                                           "prototxt/solver_synthetic.prototxt on the CPU (a few minutes), then "
+                                           "print EPE and >3px on held-out pairs for the trained net, the untrained "
+                                           "net and OpenCV's StereoSGBM. Run from the repository root.")
+    demo.add_argument("--iterations", type=int, default=None, help="training iterations (default: the solver's)")
+    demo.add_argument("--pairs", type=int, default=40, help="held-out pairs to evaluate (default: 40)")
+    demo.add_argument("--no-progress", action="store_true", help="no progress line while training")
+    demo.set_defaults(run=_cmd_demo)
+
+
+def _cmd_test(args: argparse.Namespace, out) -> None:
+    from msfnet_caffe.evaluate import (
+        classical_max_disparity_for,
+        dataset_samples,
+        evaluate,
+        make_protocol,
+        open_dataset,
+        pair_samples,
+    )
+    from msfnet_caffe.predict import make_methods, parse_method_names, read_pair_list, resolve_device
+
+    if (args.dataset is None) == (args.pairs is None):
+        raise _Failure("give a dataset (--dataset with --root) or --pairs LIST, one of them")
+    if args.dataset is not None and args.root is None:
+        raise _Failure(f"--dataset {args.dataset} needs --root DIR")
+    if args.pairs is not None and any(v is not None for v in (args.root, args.split, args.list_file, args.pass_)):
+        raise _Failure("--root, --split, --list-file and --pass go with --dataset, not with --pairs")
+    if args.iterations is not None and args.iterations < 1:
+        raise _Failure(f"--iterations must be at least 1, got {args.iterations}")
+    names = parse_method_names(args.method, have_model=args.model is not None)
+    model = _require_file(args.model, "model") if args.model else None
+    weights = _require_file(args.weights, "weights") if args.weights else None
+    if args.dataset is not None:
+        opened = open_dataset(args.dataset, args.root, split=args.split, list_file=args.list_file, pass_=args.pass_)
+        samples = dataset_samples(opened.dataset, args.iterations)
+        title, protocol_name = opened.description, opened.protocol
+        total = min(len(opened.dataset), args.iterations or len(opened.dataset))
+    else:
+        entries = read_pair_list(_require_file(args.pairs, "pair list"))
+        samples, title, protocol_name = pair_samples(entries, args.iterations), f"pair list {args.pairs}", "sceneflow"
+        total = min(len(entries), args.iterations or len(entries))
+    protocol = make_protocol(protocol_name, max_disparity=args.max_disparity, full_range=args.full_range,
+                             interpolate=not args.no_interpolate)
+    classical_max = args.classical_max_disparity or classical_max_disparity_for(protocol)
+    methods = make_methods(names, model=model, weights=weights, device=resolve_device(args.gpu),
+                           classical_max_disparity=classical_max)
+    evaluate(samples, methods, protocol, title=title, total=total, out=out, csv_path=args.csv)
+
+
+def _add_test_command(commands) -> None:
+    from msfnet_caffe.evaluate import DATASETS
+
+    test = commands.add_parser("test", help="score a deploy net (and/or SGBM, BM) on a stereo dataset, as caffe test",
+                               description="Run a deploy net with trained weights, and/or OpenCV's StereoSGBM / "
+                                           "StereoBM, on a dataset or a pair list and print per-image and summary "
+                                           "metrics in the paper's table layout: Scene Flow EPE and >3px (Table 5), "
+                                           "KITTI 2015 D1-bg / D1-fg / D1-all for All and Noc (Table 6).")
+    test.add_argument("--model", metavar="DEPLOY.prototxt", help="the deploy net (inputs: left, right image)")
+    test.add_argument("--weights", metavar="W.caffemodel", help="its trained weights")
+    test.add_argument("--method", action="append", metavar="net|sgbm|bm[,...]",
+                      help="what to evaluate, repeated or comma-separated, side by side (default: net)")
+    test.add_argument("--dataset", choices=list(DATASETS), help="the dataset (with --root)")
+    test.add_argument("--root", metavar="DIR", help="the dataset's folder")
+    test.add_argument("--split", help="sceneflow, synthetic: TRAIN or TEST (default TEST); kitti2015: val (default: "
+                                      "prototxt/kitti2015_val.txt), train (kitti2015_train.txt) or training (all 200)")
+    test.add_argument("--list-file", metavar="F", help="the sample ids to use, one per line (instead of --split)")
+    test.add_argument("--pass", dest="pass_", choices=["clean", "final"], help="Scene Flow's render pass (default: "
+                                                                                 "clean)")
+    test.add_argument("--pairs", metavar="LIST", help="a list of 'left right gt' lines instead of a dataset")
+    test.add_argument("--iterations", type=int, help="test the first N images only (default: all)")
+    limits = test.add_mutually_exclusive_group()
+    limits.add_argument("--max-disparity", type=float, metavar="D",
+                        help="Scene Flow: count ground truth 0 < d < D only (default: 192)")
+    limits.add_argument("--full-range", action="store_true", help="Scene Flow: count every valid ground truth")
+    test.add_argument("--classical-max-disparity", type=int, metavar="D",
+                      help="disparities SGBM / BM search, rounded up to 16s (default: --max-disparity, or 256 for "
+                           "KITTI and the full range)")
+    test.add_argument("--no-interpolate", action="store_true",
+                      help="count missing predictions as errors instead of filling them as the KITTI devkit does")
+    test.add_argument("--csv", metavar="F.csv", help="write per-image, mean and pooled metrics to this CSV file")
+    test.add_argument("--gpu", metavar="N|cpu", help="run the net on CUDA device N (default: the CPU)")
+    test.set_defaults(run=_cmd_test)
+
+
+def _cmd_infer(args: argparse.Namespace, out) -> None:
+    from msfnet_caffe.predict import (
+        PairEntry,
+        infer,
+        kitti_submission,
+        make_methods,
+        pairs_from_dirs,
+        parse_method_names,
+        read_pair_list,
+        resolve_device,
+    )
+
+    modes = {"LEFT RIGHT": bool(args.images), "--pairs": args.pairs is not None,
+             "--left-dir": args.left_dir is not None, "--kitti-submission": args.kitti_submission is not None}
+    chosen = [mode for mode, given in modes.items() if given]
+    if len(chosen) != 1:
+        raise _Failure(f"give one input: LEFT RIGHT, --pairs LIST, --left-dir/--right-dir or --kitti-submission DIR "
+                       f"(got {', '.join(chosen) or 'none'})")
+    if args.images and len(args.images) != 2:
+        raise _Failure(f"expected two images, LEFT RIGHT, got {len(args.images)}")
+    if args.gt is not None and not args.images:
+        raise _Failure("--gt goes with LEFT RIGHT (a pair list takes ground truth as its third column)")
+    if (args.left_dir is None) != (args.right_dir is None) or (args.gt_dir is not None and args.left_dir is None):
+        raise _Failure("--left-dir and --right-dir go together (--gt-dir with them)")
+    if (args.kitti_submission is None) != (args.kitti_root is None):
+        raise _Failure("--kitti-submission DIR and --kitti-root ROOT go together")
+    if args.kitti_submission is None and args.out is None:
+        raise _Failure("--out DIR is required (where the disparity files go)")
+    if args.kitti_submission is not None and (args.out is not None or args.figure):
+        raise _Failure("--kitti-submission writes DIR/disp_0 only: drop --out / --figure")
+    names = parse_method_names(args.method, have_model=args.model is not None)
+    if len(names) != 1:
+        raise _Failure(f"infer runs one method at a time, got {', '.join(names)}")
+    model = _require_file(args.model, "model") if args.model else None
+    weights = _require_file(args.weights, "weights") if args.weights else None
+    classical_max = args.classical_max_disparity or (256 if args.kitti_submission is not None else 192)
+    method = make_methods(names, model=model, weights=weights, device=resolve_device(args.gpu),
+                          classical_max_disparity=classical_max)[0]
+    if args.kitti_submission is not None:
+        kitti_submission(method, args.kitti_root, args.kitti_submission, progress=args.progress, out=out)
+        return
+    if args.images:
+        left, right = (Path(p) for p in args.images)
+        entries = [PairEntry(left.stem, left, right, Path(args.gt) if args.gt else None, str(left))]
+    elif args.pairs is not None:
+        entries = read_pair_list(_require_file(args.pairs, "pair list"))
+    else:
+        entries = pairs_from_dirs(args.left_dir, args.right_dir, args.gt_dir)
+    infer(entries, method, args.out, figure=args.figure, max_disparity=args.max_disparity, color_max=args.color_max,
+          interpolate=not args.no_interpolate, progress=args.progress, out=out)
+
+
+def _add_infer_command(commands) -> None:
+    infer = commands.add_parser("infer", help="disparity maps (PFM, KITTI PNG, colour) for stereo pairs; KITTI "
+                                              "submission",
+                                description="Compute disparity for one pair, a pair list or two folders with a "
+                                            "deploy net (padded to multiples of 64, cropped back) or SGBM / BM, and "
+                                            "write NAME.pfm, NAME_disp.png (KITTI 16-bit), NAME_color.png; with "
+                                            "ground truth NAME_error.png and the metrics; with --figure the Fig. 4 "
+                                            "panels. --kitti-submission writes the leaderboard's disp_0 folder.")
+    infer.add_argument("images", nargs="*", metavar="LEFT RIGHT", help="one stereo pair")
+    infer.add_argument("--model", metavar="DEPLOY.prototxt", help="the deploy net (inputs: left, right image)")
+    infer.add_argument("--weights", metavar="W.caffemodel", help="its trained weights")
+    infer.add_argument("--method", action="append", metavar="net|sgbm|bm", help="what computes the disparity "
+                                                                                "(default: net)")
+    infer.add_argument("--gt", metavar="GT.pfm|GT.png", help="ground truth of the pair LEFT RIGHT")
+    infer.add_argument("--pairs", metavar="LIST", help="pairs as lines 'left right [gt]'")
+    infer.add_argument("--left-dir", metavar="DIR", help="left images (each with the same file name in --right-dir)")
+    infer.add_argument("--right-dir", metavar="DIR", help="right images")
+    infer.add_argument("--gt-dir", metavar="DIR", help="ground truth NAME.pfm or NAME.png for --left-dir's images")
+    infer.add_argument("--out", metavar="DIR", help="the output folder (created)")
+    infer.add_argument("--figure", action="store_true", help="also write NAME_figure.png (left, disparity, error)")
+    infer.add_argument("--max-disparity", type=float, metavar="D",
+                       help="metrics count ground truth 0 < d < D only (default: the full range)")
+    infer.add_argument("--color-max", type=float, metavar="D",
+                       help="disparity shown white in the colour maps (default: the ground truth's maximum, else "
+                            "the prediction's)")
+    infer.add_argument("--classical-max-disparity", type=int, metavar="D",
+                       help="disparities SGBM / BM search (default: 192; 256 for --kitti-submission)")
+    infer.add_argument("--no-interpolate", action="store_true",
+                       help="do not fill missing predictions (devkit interpolation) in the metrics and pictures")
+    infer.add_argument("--kitti-submission", metavar="DIR", help="write DIR/disp_0/NNNNNN_10.png for the 200 "
+                                                                 "KITTI 2015 test pairs")
+    infer.add_argument("--kitti-root", metavar="ROOT", help="the KITTI 2015 stereo folder (holding testing/)")
+    infer.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                       help="draw a progress bar on stderr (default: only on a terminal)")
+    infer.add_argument("--gpu", metavar="N|cpu", help="run the net on CUDA device N (default: the CPU)")
+    infer.set_defaults(run=_cmd_infer)
+
+
 # Each command adds its subparser and sets ``run`` (a function of the parsed arguments and stdout).
-_COMMAND_ADDERS = [_add_net_command, _add_draw_command, _add_time_command, _add_plot_log_command, _add_train_command]
+_COMMAND_ADDERS = [_add_demo_command, _add_net_command, _add_draw_command, _add_time_command, _add_plot_log_command,
+                   _add_train_command, _add_test_command, _add_infer_command]
 
 
 def _build_parser() -> argparse.ArgumentParser:

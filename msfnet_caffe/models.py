@@ -27,6 +27,10 @@ MSFNet (Zhang et al., ACML 2018) has three parts; the choices the paper leaves o
   full resolution, with skips), a residual prediction, and outputs ``d + residual``. The last stack's output
   is the blob ``disp``.
 
+Training files read their data with StereoData layers (:data:`SCENEFLOW` for MSFNet, the ablations and
+DispNetC, as the paper; ``msfnet_train_kitti`` and ``msfnet_train_synthetic`` for fine-tuning and the CPU demo),
+a TRAIN layer with random crops and a TEST layer with centred crops for test nets.
+
 Every prediction is a disparity in full-resolution pixels, whatever its scale (as DispNet): the ground truth
 is resized with the fork's Downsample layer, values unchanged. Training nets compare each prediction with
 it by L1Loss (normalize_by_num_entries: the paper's mean over pixels; NaN ground truth is masked) with the
@@ -45,8 +49,9 @@ from pathlib import Path
 from msfnet_caffe.netspec import NetSpec
 from msfnet_caffe.proto import EnumValue
 
-__all__ = ["DISPNETC_LOSS_WEIGHTS", "MSFNET_LOSS_WEIGHTS", "MSFNET_VARIANTS", "MSFNetConfig", "NETWORKS",
-           "dispnetc", "msfnet", "render_all", "write_all"]
+__all__ = ["DATA_SOURCES", "DISPNETC_LOSS_WEIGHTS", "DataSource", "KITTI", "MSFNET_LOSS_WEIGHTS", "MSFNET_VARIANTS",
+           "MSFNetConfig", "NETWORKS", "SCENEFLOW", "SYNTHETIC", "dispnetc", "msfnet", "render", "render_all",
+           "write_all"]
 
 HEIGHT, WIDTH = 384, 768  # the paper's training crop
 TRAIN_BATCH, DEPLOY_BATCH = 2, 1  # the paper's batch sizes for training and testing
@@ -59,6 +64,43 @@ MSFNET_LOSS_WEIGHTS = {"disp": 1.0, "sgrm_disp": 1.0, "predict_disp0": 1.0, "pre
 # DispNetC's finest prediction is at 1/2: it weighs 1, each coarser one half the next finer.
 DISPNETC_LOSS_WEIGHTS = {"predict_disp1": 1.0, "predict_disp2": 0.5, "predict_disp3": 0.25,
                          "predict_disp4": 0.125, "predict_disp5": 0.0625, "predict_disp6": 0.03125}
+
+@dataclasses.dataclass(frozen=True)
+class DataSource:
+    """The StereoData layers of a training file: the TRAIN layer (random crops) and the TEST layer (centred
+    crops, batch 1) for test nets; sizes are (height, width), multiples of 64. Paths are relative to the
+    current directory, as Caffe's."""
+
+    name: str
+    train: dict
+    crop: tuple[int, int]
+    test: dict
+    test_crop: tuple[int, int]
+
+
+SCENEFLOW = DataSource(
+    "sceneflow",
+    {"dataset": EnumValue("SCENEFLOW"), "root": "data/FlyingThings3D", "list_file": "data/sceneflow_train.txt",
+     "pass": EnumValue("CLEAN"), "num_workers": 4},
+    (HEIGHT, WIDTH),  # the paper's random crops of the 540 x 960 frames
+    {"dataset": EnumValue("SCENEFLOW"), "root": "data/FlyingThings3D", "list_file": "data/sceneflow_test.txt",
+     "pass": EnumValue("CLEAN"), "num_workers": 2},
+    (512, 960))  # the largest multiple-of-64 window of a 540 x 960 frame
+KITTI = DataSource(
+    "kitti",
+    {"dataset": EnumValue("KITTI2015"), "root": "data/kitti2015", "list_file": "prototxt/kitti2015_train.txt",
+     "num_workers": 4},
+    (320, 768),  # KITTI frames are 370 to 376 rows high: 384-row crops do not fit
+    {"dataset": EnumValue("KITTI2015"), "root": "data/kitti2015", "list_file": "prototxt/kitti2015_val.txt",
+     "num_workers": 2},
+    (320, 1216))  # the largest multiple-of-64 window of the smallest (370 x 1224) frames
+SYNTHETIC = DataSource(
+    "synthetic",
+    {"dataset": EnumValue("SYNTHETIC"), "root": "data/synthetic", "split": EnumValue("TRAIN"), "num_workers": 2},
+    (128, 256),  # small enough for a few minutes of CPU training
+    {"dataset": EnumValue("SYNTHETIC"), "root": "data/synthetic", "split": EnumValue("TEST"), "num_workers": 1},
+    (256, 512))  # the default synthetic frames, whole
+DATA_SOURCES = {source.name: source for source in (SCENEFLOW, KITTI, SYNTHETIC)}
 
 IMAGE_SCALE = 1.0 / 255.0
 IMAGE_SHIFT = -0.5
@@ -126,12 +168,25 @@ class _Builder:
             "stride_1": 1, "stride_2": 1})
         return self.relu(top)
 
-    def images(self, batch: int, height: int, width: int, ground_truth: bool) -> tuple[str, ...]:
+    def images(self, batch: int, height: int, width: int, ground_truth: bool,
+               data: DataSource | None = None) -> tuple[str, ...]:
+        """The input blobs: Input layers (deploy nets, and training nets without a data source, fed from
+        Python), or a data source's TRAIN and TEST StereoData layers."""
         names = ["image_left", "image_right"] + (["disp_gt"] if ground_truth else [])
-        for name in names:
-            channels = 1 if name == "disp_gt" else 3
-            self.spec.layer(name, "Input", tops=[name],
-                            input_param={"shape": {"dim": [batch, channels, height, width]}})
+        if data is None:
+            for name in names:
+                channels = 1 if name == "disp_gt" else 3
+                self.spec.layer(name, "Input", tops=[name],
+                                input_param={"shape": {"dim": [batch, channels, height, width]}})
+        else:
+            for phase, fields, size, phase_batch in (("TRAIN", data.train, data.crop, batch),
+                                                     ("TEST", data.test, data.test_crop, 1)):
+                param = {"dataset": fields["dataset"], "root": fields["root"]}
+                param.update({k: v for k, v in fields.items() if k not in ("dataset", "root", "num_workers")})
+                param.update({"batch_size": phase_batch, "crop_height": size[0], "crop_width": size[1],
+                              "shuffle": phase == "TRAIN", "seed": 0, "num_workers": fields["num_workers"]})
+                self.spec.layer(f"data_{phase.lower()}", "StereoData", tops=names,
+                                include={"phase": EnumValue(phase)}, stereo_data_param=param)
         for name in names[:2]:
             self.spec.layer(f"{name}_scale", "Power", [name], [name],
                             power_param={"scale": IMAGE_SCALE, "shift": IMAGE_SHIFT})
@@ -282,11 +337,12 @@ def _guidance_residual_module(b: _Builder, k: int, disparity: str, detail_left: 
 
 
 def msfnet(config: MSFNetConfig = MSFNET_VARIANTS[0], *, train: bool = False, batch: int | None = None,
-           height: int = HEIGHT, width: int = WIDTH) -> NetSpec:
-    """The MSFNet variant ``config`` as a NetSpec (training net with ground truth and losses, or deploy)."""
+           height: int = HEIGHT, width: int = WIDTH, data: DataSource | None = None) -> NetSpec:
+    """The MSFNet variant ``config`` as a NetSpec: a training net (ground truth, losses; StereoData layers of
+    ``data``, or Input layers of ``batch`` x ``height`` x ``width`` without it) or a deploy net."""
     batch = (TRAIN_BATCH if train else DEPLOY_BATCH) if batch is None else batch
     b = _Builder(config.name, relu_slope=0.0)
-    left, right, *gt = b.images(batch, height, width, ground_truth=train)
+    left, right, *gt = b.images(batch, height, width, ground_truth=train, data=data if train else None)
     _msfm_tower(b, left, "a")
     _msfm_tower(b, right, "b")
     prior_left = _local_prior(b, "a")
@@ -337,7 +393,8 @@ def msfnet(config: MSFNetConfig = MSFNET_VARIANTS[0], *, train: bool = False, ba
 # ---------------------------------------------------------------------------------------------------- DispNetC
 
 
-def dispnetc(*, train: bool = False, batch: int | None = None, height: int = HEIGHT, width: int = WIDTH) -> NetSpec:
+def dispnetc(*, train: bool = False, batch: int | None = None, height: int = HEIGHT, width: int = WIDTH,
+             data: DataSource | None = None) -> NetSpec:
     """DispNetCorr1D (Mayer et al., CVPR 2016) with leaky ReLUs (slope 0.1) as the original.
 
     Shared conv1 / conv2 towers, Correlation1D (k 1, D 40, pad 40: 81 channels) at 1/4 joined with conv_redir,
@@ -346,7 +403,7 @@ def dispnetc(*, train: bool = False, batch: int | None = None, height: int = HEI
     """
     batch = (TRAIN_BATCH if train else DEPLOY_BATCH) if batch is None else batch
     b = _Builder("dispnetc", relu_slope=0.1)
-    left, right, *gt = b.images(batch, height, width, ground_truth=train)
+    left, right, *gt = b.images(batch, height, width, ground_truth=train, data=data if train else None)
     for image, side in ((left, "a"), (right, "b")):
         x = b.conv(f"conv1{side}", image, 64, 7, 2, share="conv1")
         b.conv(f"conv2{side}", x, 128, 5, 2, share="conv2")
@@ -375,33 +432,40 @@ def dispnetc(*, train: bool = False, batch: int | None = None, height: int = HEI
 def _msfnet_files() -> dict[str, Callable[..., NetSpec]]:
     files = {}
     for config in MSFNET_VARIANTS:
-        files[f"{config.name}_train.prototxt"] = lambda c=config, **kw: msfnet(c, train=True, **kw)
-        files[f"{config.name}_deploy.prototxt"] = lambda c=config, **kw: msfnet(c, train=False, **kw)
+        files[f"{config.name}_train.prototxt"] = lambda c=config, data=SCENEFLOW, **kw: msfnet(c, train=True,
+                                                                                             data=data, **kw)
+        files[f"{config.name}_deploy.prototxt"] = lambda c=config, data=None, **kw: msfnet(c, **kw)
     return files
 
 
-# file name -> function(batch=None, height=..., width=...) -> NetSpec
+# file name -> function(batch=None, height=..., width=..., data=<its DataSource>) -> NetSpec. Training files read
+# their data through StereoData layers; data=None gives Input layers of the given size instead.
 NETWORKS: dict[str, Callable[..., NetSpec]] = {
     **_msfnet_files(),
-    "dispnetc_train.prototxt": lambda **kw: dispnetc(train=True, **kw),
-    "dispnetc_deploy.prototxt": lambda **kw: dispnetc(train=False, **kw),
+    "msfnet_train_kitti.prototxt": lambda data=KITTI, **kw: msfnet(train=True, data=data, **kw),
+    "msfnet_train_synthetic.prototxt": lambda data=SYNTHETIC, **kw: msfnet(train=True, data=data, **kw),
+    "dispnetc_train.prototxt": lambda data=SCENEFLOW, **kw: dispnetc(train=True, data=data, **kw),
+    "dispnetc_deploy.prototxt": lambda data=None, **kw: dispnetc(**kw),
 }
 
 _DESCRIPTIONS = {f"{c.name}_{kind}.prototxt": f"{c.description}; {kind} net" for c in MSFNET_VARIANTS
                  for kind in ("train", "deploy")}
+_DESCRIPTIONS["msfnet_train_kitti.prototxt"] = "MSFNet; train net on KITTI 2015 (fine-tuning)"
+_DESCRIPTIONS["msfnet_train_synthetic.prototxt"] = "MSFNet; train net on the synthetic set (the CPU demo)"
 _DESCRIPTIONS["dispnetc_train.prototxt"] = "DispNetCorr1D baseline (Mayer et al. 2016); train net"
 _DESCRIPTIONS["dispnetc_deploy.prototxt"] = "DispNetCorr1D baseline (Mayer et al. 2016); deploy net"
 
 
-def render(file_name: str, **sizes: int) -> str:
-    """The prototxt text of one file of :data:`NETWORKS` (``batch``, ``height``, ``width`` override the sizes)."""
+def render(file_name: str, **options) -> str:
+    """The prototxt text of one file of :data:`NETWORKS`; ``batch``, ``height``, ``width`` override the sizes
+    and ``data=None`` replaces a training file's StereoData layers by Input layers of that size."""
     header = (f"{_DESCRIPTIONS[file_name]}.\n"
               "Generated by `python -m msfnet_caffe.models` (msfnet_caffe/models.py): edit that, not this file.")
-    return NETWORKS[file_name](**sizes).to_text(header)
+    return NETWORKS[file_name](**options).to_text(header)
 
 
-def render_all(**sizes: int) -> dict[str, str]:
-    return {name: render(name, **sizes) for name in NETWORKS}
+def render_all(**options) -> dict[str, str]:
+    return {name: render(name, **options) for name in NETWORKS}
 
 
 def write_all(directory: str | Path) -> list[Path]:

@@ -39,9 +39,15 @@ def table_1_blobs() -> dict[str, tuple[int, int, int]]:
     return blobs
 
 
+def is_training_file(file_name: str) -> bool:
+    return "_train" in file_name
+
+
 def build(file_name: str, **sizes) -> Net:
-    phase = "TRAIN" if file_name.endswith("_train.prototxt") else "TEST"
-    return Net(models.render(file_name, **sizes) if sizes else PROTOTXT / file_name, phase, seed=5)
+    """A file's net; training files with Input layers instead of their StereoData layers (no data needed)."""
+    if is_training_file(file_name):
+        return Net(models.render(file_name, data=None, **sizes), "TRAIN", seed=5)
+    return Net(models.render(file_name, **sizes) if sizes else PROTOTXT / file_name, "TEST", seed=5)
 
 
 def layer_types(net: Net) -> list[str]:
@@ -58,7 +64,7 @@ def test_committed_files_equal_the_generator_output():
         path = PROTOTXT / name
         assert path.exists(), f"{path} missing: run python -m msfnet_caffe.models"
         assert path.read_text() == text, f"{path} is stale: run python -m msfnet_caffe.models"
-    network_files = {p.name for p in PROTOTXT.glob("*_train.prototxt")} | \
+    network_files = {p.name for p in PROTOTXT.glob("*_train*.prototxt")} | \
         {p.name for p in PROTOTXT.glob("*_deploy.prototxt")}
     assert network_files == set(models.NETWORKS), "network prototxt files the generator does not know"
 
@@ -211,12 +217,48 @@ def test_netspec_refuses_duplicates_and_unknown_bottoms():
     assert net.fed_blobs == {"data": (1, 1, 2, 2)}
 
 
-@pytest.mark.parametrize("solver", ["solver_sceneflow.prototxt", "solver_kitti.prototxt"])
-def test_paper_solvers_name_a_net_that_builds(solver, monkeypatch):
+@pytest.fixture(scope="module")
+def data_tree(tmp_path_factory):
+    """The data the training files name, relative to a working directory: a Scene Flow frame per split with its
+    list files, two KITTI training frames with a list file, and a small synthetic set, each of the real size."""
+    from msfnet_caffe.data.formats import write_list_file
+    from msfnet_caffe.data.synthetic import generate
+    from msfnet_caffe.data.testing import write_kitti_tree, write_sceneflow_tree
+
+    root = tmp_path_factory.mktemp("work")
+    written = write_sceneflow_tree(root / "data" / "FlyingThings3D", {"TRAIN": 1, "TEST": 1}, height=540, width=960)
+    for split in ("train", "test"):
+        write_list_file(root / "data" / f"sceneflow_{split}.txt",
+                        [i for i in written if i.startswith(split.upper())])
+    kitti = write_kitti_tree(root / "data" / "kitti2015", training=2, testing=0, height=375, width=1242)
+    for name in ("kitti2015_train.txt", "kitti2015_val.txt"):
+        write_list_file(root / "prototxt" / name, sorted(kitti))
+    generate(root / "data" / "synthetic", train=2, test=1, height=256, width=512, seed=0, workers=1)
+    for path in PROTOTXT.glob("*.prototxt"):
+        (root / "prototxt" / path.name).write_text(path.read_text())
+    return root
+
+
+@pytest.mark.parametrize("file_name, crop, test_crop", [
+    ("msfnet_train.prototxt", (384, 768), (512, 960)), ("dispnetc_train.prototxt", (384, 768), (512, 960)),
+    ("msfnet_no_guidance_train.prototxt", (384, 768), (512, 960)),
+    ("msfnet_train_kitti.prototxt", (320, 768), (320, 1216)),
+    ("msfnet_train_synthetic.prototxt", (128, 256), (256, 512))])
+def test_training_files_read_their_data(file_name, crop, test_crop, data_tree, monkeypatch):
+    monkeypatch.chdir(data_tree)  # the files' paths are relative to the current directory, as Caffe's
+    train = Net(PROTOTXT / file_name, "TRAIN", seed=5)
+    assert train.layer("data_train").spec.type == "StereoData"
+    assert [train.blob_shapes[b] for b in ("image_left", "disp_gt")] == [(2, 3, *crop), (2, 1, *crop)]
+    test = Net(PROTOTXT / file_name, "TEST", seed=5)
+    assert test.layer_names[0] == "data_test" and test.blob_shapes["image_left"] == (1, 3, *test_crop)
+
+
+@pytest.mark.parametrize("solver", ["solver_sceneflow.prototxt", "solver_kitti.prototxt", "solver_synthetic.prototxt"])
+def test_solvers_name_a_net_that_builds(solver, data_tree, monkeypatch):
     from msfnet_caffe.solver import read_solver_parameter
 
-    monkeypatch.chdir(PROTOTXT.parent)  # Caffe resolves net paths against the current directory
-    spec = read_solver_parameter(PROTOTXT / solver)
+    monkeypatch.chdir(data_tree)  # Caffe resolves net paths against the current directory
+    spec = read_solver_parameter(Path("prototxt") / solver)
     phase, level, stages = spec.train_net.net_state(spec.train_net.load())
     net = Net(spec.train_net.load(), phase, level=level, stages=stages)
-    assert net.name == "msfnet" and net.loss_weights
+    assert net.name == "msfnet" and net.loss_weights and net.layer_names[0] == "data_train"
