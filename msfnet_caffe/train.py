@@ -13,6 +13,18 @@
 - ``--snapshot X.solverstate`` restores (weights, history, iteration, and the side file's RNG / data state);
 - then ``Solve()``, logging ``Starting Optimization`` and ``Optimization Done.``.
 
+Data-parallel under ``torchrun`` (``RANK``, ``WORLD_SIZE``, ... set; see
+:mod:`msfnet_caffe.solver.distributed`): with more than one rank, the process group is initialised (NCCL on
+CUDA, gloo on the CPU), rank ``local_rank`` of a node uses ``cuda:local_rank`` (``--gpu all`` or the solver's
+GPU mode) or entry ``local_rank`` of ``--gpu 0,1,...``; the prototxt's batch is each rank's. Rank 0 logs, shows
+the progress line and writes snapshots; the other ranks log warnings and errors only, tagged ``[rank r]``.
+Rank 0's signals decide for all ranks. torchrun starts its workers in their own sessions; a signal it receives
+(Ctrl-C's SIGINT, SIGTERM, SIGHUP) it forwards to every worker, then ends the run (SIGKILL after its shutdown
+timeout, 30 s). So Ctrl-C on torchrun has the ``sigint_effect``; under torchrun SIGTERM has it too (what
+schedulers preempt with, and what older torchruns forward); a SIGHUP meant to snapshot and go on is sent to rank
+0's process. ``collective_timeout`` (minutes) bounds every wait for the other ranks, rank 0's test passes
+included. A single-process torchrun (``WORLD_SIZE=1``) builds no process group.
+
 Logging: every ``msfnet_caffe`` logger at INFO goes to stderr in glog's format,
 ``I0102 15:04:05.123456 12345 core.py:301] Iteration 20, lr = 0.0001`` (level letter, month-day, time, thread
 id, source file:line; the message text is Caffe's). ``quiet`` shows warnings and errors only.
@@ -30,12 +42,20 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from typing import TextIO
 
 import torch
 
-from msfnet_caffe.solver import Solver, SolverAction, SolverError, read_solver_parameter, select_device
+from msfnet_caffe.solver import (
+    DataParallelGroup,
+    LaunchEnvironment,
+    Solver,
+    SolverAction,
+    SolverError,
+    read_solver_parameter,
+    select_device,
+)
 
 __all__ = ["EFFECTS", "GlogFormatter", "ProgressLine", "SignalHandler", "train"]
 
@@ -51,11 +71,15 @@ class GlogFormatter(logging.Formatter):
     _LETTERS = {logging.DEBUG: "I", logging.INFO: "I", logging.WARNING: "W", logging.ERROR: "E",
                 logging.CRITICAL: "F"}
 
+    def __init__(self, tag: str = ""):
+        super().__init__()
+        self.tag = tag  # after the prefix (``[rank 1] ``), so rank 0's lines stay Caffe's
+
     def format(self, record: logging.LogRecord) -> str:
         when = datetime.datetime.fromtimestamp(record.created)
         letter = self._LETTERS.get(record.levelno, "I")
         prefix = (f"{letter}{when:%m%d %H:%M:%S}.{when.microsecond:06d} {threading.get_native_id():>5} "
-                  f"{record.filename}:{record.lineno}] ")
+                  f"{record.filename}:{record.lineno}] {self.tag}")
         text = prefix + record.getMessage()
         if record.exc_info:
             text += "\n" + self.formatException(record.exc_info)
@@ -144,18 +168,22 @@ class _ProgressAwareHandler(logging.StreamHandler):
 
 class SignalHandler:
     """Caffe's SignalHandler: SIGINT / SIGHUP only set a flag; :meth:`check` (the solver's action request)
-    returns the effect of a pending signal (SIGHUP first, as Caffe) and clears it. A context manager that
-    installs its handlers and puts the previous ones back (signals can only be handled on the main thread;
-    elsewhere nothing is installed and a warning is logged)."""
+    returns the effect of a pending signal (SIGHUP first, as Caffe, then SIGINT, then SIGTERM) and clears it. A
+    context manager that installs its handlers and puts the previous ones back (signals can only be handled on the
+    main thread; elsewhere nothing is installed and a warning is logged). ``sigterm_effect``: None leaves SIGTERM
+    alone (Caffe); under torchrun it is the sigint_effect (see the module docstring)."""
 
-    def __init__(self, sigint_effect: str = "stop", sighup_effect: str = "snapshot"):
-        for name, effect in (("sigint_effect", sigint_effect), ("sighup_effect", sighup_effect)):
-            if effect not in EFFECTS:
+    def __init__(self, sigint_effect: str = "stop", sighup_effect: str = "snapshot", sigterm_effect: str | None = None):
+        for name, effect in (("sigint_effect", sigint_effect), ("sighup_effect", sighup_effect),
+                             ("sigterm_effect", sigterm_effect)):
+            if effect not in EFFECTS and not (name == "sigterm_effect" and effect is None):
                 raise ValueError(f"Invalid signal effect \"{effect}\" was specified for {name} (known: "
                                  f"{', '.join(EFFECTS)})")
         self.effects = {signal.SIGINT: EFFECTS[sigint_effect]}
         if hasattr(signal, "SIGHUP"):
             self.effects[signal.SIGHUP] = EFFECTS[sighup_effect]
+        if sigterm_effect is not None:
+            self.effects[signal.SIGTERM] = EFFECTS[sigterm_effect]
         self._pending: set[int] = set()
         self._previous: dict[int, object] = {}
 
@@ -163,7 +191,7 @@ class SignalHandler:
         self._pending.add(signum)
 
     def check(self) -> SolverAction:
-        for signum in (getattr(signal, "SIGHUP", None), signal.SIGINT):
+        for signum in (getattr(signal, "SIGHUP", None), signal.SIGINT, signal.SIGTERM):
             if signum in self._pending:
                 self._pending.discard(signum)
                 return self.effects[signum]
@@ -184,11 +212,11 @@ class SignalHandler:
 
 
 @contextmanager
-def _logging_to(stream: TextIO, progress: ProgressLine | None, quiet: bool):
+def _logging_to(stream: TextIO, progress: ProgressLine | None, quiet: bool, tag: str = ""):
     """Routes the ``msfnet_caffe`` loggers to ``stream`` in glog's format for the duration of a run."""
     root = logging.getLogger("msfnet_caffe")
     handler = _ProgressAwareHandler(stream, progress)
-    handler.setFormatter(GlogFormatter())
+    handler.setFormatter(GlogFormatter(tag))
     previous_level = root.level
     root.addHandler(handler)
     root.setLevel(logging.WARNING if quiet else logging.INFO)
@@ -199,54 +227,70 @@ def _logging_to(stream: TextIO, progress: ProgressLine | None, quiet: bool):
         root.setLevel(previous_level)
 
 
-def _device_lines(device: torch.device) -> None:
+def _device_lines(device: torch.device, parallel: DataParallelGroup | None) -> None:
     if device.type == "cpu":
         log.info("Use CPU.")
     else:
         log.info("Using GPUs %d", device.index)
         log.info("GPU %d: %s", device.index, torch.cuda.get_device_name(device))
+    if parallel is not None:
+        log.info("Data-parallel training on %d ranks (%s): each rank runs the net's batch, the effective batch is "
+                 "%d times it", parallel.world_size, parallel.backend, parallel.world_size)
 
 
 def train(solver: str, *, weights: Sequence[str] = (), snapshot: str | None = None, gpu: str | None = None,
           sigint_effect: str = "stop", sighup_effect: str = "snapshot", progress: bool | None = None,
-          quiet: bool = False, stream: TextIO | None = None) -> Solver:
+          quiet: bool = False, stream: TextIO | None = None, collective_timeout: float | None = None) -> Solver:
     """Runs ``caffe train`` (see the module docstring) and returns the solver after ``Solve()``.
 
     ``weights``: weights files (each may be a comma-separated list); ``snapshot``: a ``.solverstate`` to resume;
     ``gpu``: the ``--gpu`` value; ``progress``: None = only on a terminal; ``stream``: where the log and the
-    progress line go (default stderr).
+    progress line go (default stderr). Under torchrun this is one rank of a data-parallel run;
+    ``collective_timeout``: minutes a rank waits in a collective (torch's default when None).
     """
     stream = stream if stream is not None else sys.stderr
     if snapshot and weights:
         raise SolverError("Give a snapshot to resume training or weights to finetune but not both.")
-    handler = SignalHandler(sigint_effect, sighup_effect)
+    if collective_timeout is not None and not collective_timeout > 0:
+        raise SolverError(f"--collective_timeout must be a positive number of minutes, got {collective_timeout}")
+    launch = LaunchEnvironment.from_environ()
+    rank = launch.rank if launch is not None else 0
+    tag = f"[rank {rank}] " if rank else ""
+    handler = SignalHandler(sigint_effect, sighup_effect, sigterm_effect=sigint_effect if launch is not None else None)
     in_place = stream.isatty() if hasattr(stream, "isatty") else False
-    show_progress = in_place if progress is None else progress
+    show_progress = rank == 0 and (in_place if progress is None else progress)
+    quiet = quiet or rank > 0
     line = None
-    with _logging_to(stream, None, quiet):
-        spec = read_solver_parameter(solver)
-        device = select_device(gpu, spec)
-        _device_lines(device)
-        model = Solver(spec, device=device, weights=[] if snapshot or weights else None)
-        if show_progress:
-            line = ProgressLine(stream, spec.params.max_iter, in_place=in_place)
-            model.callbacks.append(line.update)
-    with _logging_to(stream, line, quiet), handler:
-        model.action_request = handler.check
-        if snapshot:
-            log.info("Resuming from %s", snapshot)
-            model.restore(snapshot)
-        elif weights:
-            model.load_weights(weights)
-        log.info("Starting Optimization")
-        try:
-            if line is not None:
-                line.start(model.iter)
-            model.solve()
-            if line is not None:
-                line.update(model, force=True)
-        finally:
-            if line is not None:
-                line.close()
-        log.info("Optimization Done.")
+    with ExitStack() as cleanup:
+        with _logging_to(stream, None, quiet, tag):
+            spec = read_solver_parameter(solver)
+            device = select_device(gpu, spec, launch=launch)
+            parallel = None
+            if launch is not None and launch.world_size > 1:
+                timeout = None if collective_timeout is None else datetime.timedelta(minutes=collective_timeout)
+                parallel = DataParallelGroup.from_torchrun(device, environment=launch, timeout=timeout)
+                cleanup.callback(parallel.close)
+            _device_lines(device, parallel)
+            model = Solver(spec, device=device, weights=[] if snapshot or weights else None, parallel=parallel)
+            if show_progress:
+                line = ProgressLine(stream, spec.params.max_iter, in_place=in_place)
+                model.callbacks.append(line.update)
+        with _logging_to(stream, line, quiet, tag), handler:
+            model.action_request = handler.check
+            if snapshot:
+                log.info("Resuming from %s", snapshot)
+                model.restore(snapshot)
+            elif weights:
+                model.load_weights(weights)
+            log.info("Starting Optimization")
+            try:
+                if line is not None:
+                    line.start(model.iter)
+                model.solve()
+                if line is not None:
+                    line.update(model, force=True)
+            finally:
+                if line is not None:
+                    line.close()
+            log.info("Optimization Done.")
     return model

@@ -5,11 +5,13 @@ the training loop, snapshots and exact resumption.
 - :mod:`.lr_policy`: ``GetLearningRate`` with Caffe's rounding (:class:`LearningRateSchedule`);
 - :mod:`.update_rules`: SGD, Nesterov, AdaGrad, RMSProp, AdaDelta, Adam, op for op in float32;
 - :mod:`.core`: the :class:`Solver` (Caffe's Solver / SGDSolver loop, test nets, snapshots, restore);
-- :mod:`.resume_state`: the snapshot side file (RNG and data-layer state) that makes resumption exact.
+- :mod:`.resume_state`: the snapshot side file (RNG and data-layer state) that makes resumption exact;
+- :mod:`.distributed`: data-parallel training on torch.distributed (:class:`DataParallelGroup`, torchrun).
 
 ``Solver("solver.prototxt").solve()`` trains as ``caffe train -solver solver.prototxt`` does.
 """
 from .core import Feed, SnapshotFiles, Solver, SolverAction, SolverError, TestFeed, cpp_float, select_device
+from .distributed import DataParallelGroup, DistributedError, LaunchEnvironment
 from .lr_policy import LearningRateSchedule, LrPolicy
 from .parameter import (
     NetSource,
@@ -26,7 +28,10 @@ from .update_rules import UPDATE_RULES, UpdateRule
 
 __all__ = [
     "UPDATE_RULES",
+    "DataParallelGroup",
+    "DistributedError",
     "Feed",
+    "LaunchEnvironment",
     "LearningRateSchedule",
     "LrPolicy",
     "NetSource",

@@ -21,6 +21,14 @@ pass_index)`` / ``test_feed(test_net_id, test_iteration)`` returning the tensors
 layers produce their own. ``action_request`` (Caffe's action function, e.g. the signal handler) is polled after
 every iteration and test batch; ``callbacks`` are called with the solver after every iteration.
 
+Data parallelism (``parallel``: a :class:`~.distributed.DataParallelGroup`; see :mod:`.distributed`): rank r
+seeds with ``random_seed + r``; parameters are broadcast from rank 0 after set-up and every weights load or
+restore; train-net data layers with ``shard`` are sharded; after the passes the loss and rank 0's action
+request are all-reduced (the display shows the mean loss of the ranks, every rank acts on rank 0's request), and
+``apply_update`` averages the gradients over the ranks before clipping; rank 0 alone tests (the others wait) and
+writes snapshots. ``snapshot``, ``restore``, ``load_weights``, ``step`` and ``solve`` are collective: every rank
+calls them at the same point.
+
 Log lines are Caffe's text (``Iteration 20 (12.3 iter/s, 1.62s/20 iters), loss = 0.0123``), numbers printed as
 C++'s ``ostream`` prints them (6 significant digits). Output blobs are listed in name order, as Caffe's
 ``std::set`` of available blobs orders them.
@@ -42,9 +50,16 @@ from msfnet_caffe.net import Net
 from msfnet_caffe.net_io import copy_from, to_caffe_layers
 from msfnet_caffe.proto import Message, SchemaError, to_text
 
+from .distributed import DataParallelGroup, LaunchEnvironment
 from .lr_policy import LearningRateSchedule
 from .parameter import NetSource, Regularization, SolverMode, SolverSpec, read_solver_parameter
-from .resume_state import read_resume_state, resume_state_path, write_resume_state
+from .resume_state import (
+    apply_resume_state,
+    load_resume_state,
+    local_resume_state,
+    resume_state_path,
+    write_resume_state,
+)
 
 __all__ = ["Feed", "SnapshotFiles", "Solver", "SolverAction", "SolverError", "TestFeed", "cpp_float",
            "select_device"]
@@ -84,34 +99,49 @@ def cpp_float(value) -> str:
     return f"{float(value):g}"
 
 
-def select_device(gpu: str | None, spec: SolverSpec | None = None) -> torch.device:
+def select_device(gpu: str | None, spec: SolverSpec | None = None, *,
+                  launch: LaunchEnvironment | None = None) -> torch.device:
     """The device of caffe's ``-gpu`` flag: ``None`` → the solver's ``solver_mode: GPU`` / ``device_id`` when
     the file sets solver_mode (caffe.proto's default GPU counts only when written, as in ``caffe train``), else
-    the CPU; ``"cpu"``; ``"all"`` (every CUDA device); ``"N"`` or ``"N,M"``. CUDA without a CUDA device, an
-    unknown id or several devices (Caffe's NCCL data parallelism is not implemented) are SolverErrors."""
+    the CPU; ``"cpu"``; ``"all"`` (every CUDA device); ``"N"`` or ``"N,M"``. One process trains on one device:
+    several ids (or ``all`` with several devices) need one process per device, launched by torchrun.
+
+    Under torchrun (``launch``: this process's :class:`LaunchEnvironment`), rank ``local_rank`` of the node uses
+    ``cuda:local_rank`` for ``all`` and for the solver's GPU mode (``device_id`` is then not used), and entry
+    ``local_rank`` of an id list, which must then hold one id per local rank. CUDA without a CUDA device, an
+    unknown id or a list that does not fit are SolverErrors."""
     if gpu is None:
         if spec is None or not spec.params.is_set("solver_mode") or spec.params.solver_mode is SolverMode.CPU:
             return torch.device("cpu")
         origin = f"{spec.params.location_of('solver_mode')}: solver_mode: GPU (device_id {spec.params.device_id})"
-        ids = [spec.params.device_id]
+        ids = [spec.params.device_id] if launch is None else [launch.local_rank]
     elif gpu.strip().lower() == "cpu":
         return torch.device("cpu")
     elif gpu.strip().lower() == "all":
         origin = "--gpu all"
-        ids = list(range(torch.cuda.device_count())) if torch.cuda.is_available() else []
+        if launch is not None:
+            ids = [launch.local_rank]
+        else:
+            ids = list(range(torch.cuda.device_count())) if torch.cuda.is_available() else []
     else:
         origin = f"--gpu {gpu}"
         try:
             ids = [int(part) for part in gpu.split(",")]
         except ValueError:
             raise SolverError(f"{origin}: expected 'cpu', 'all' or device ids such as '0' or '0,1'") from None
+        if launch is not None:
+            if len(ids) != launch.local_world_size:
+                raise SolverError(f"{origin}: under torchrun each of the {launch.local_world_size} processes of "
+                                  f"this node takes one id of the list, which has {len(ids)}")
+            ids = [ids[launch.local_rank]]
     if not torch.cuda.is_available():
         raise SolverError(f"{origin} asks for CUDA, but CUDA is not available (torch {torch.__version__}, "
                           f"{'built without CUDA' if torch.version.cuda is None else 'no CUDA device visible'}); "
                           f"use --gpu cpu")
     if len(ids) != 1:
-        raise SolverError(f"{origin}: training on {len(ids)} GPUs (Caffe's NCCL data parallelism) is not "
-                          f"implemented; choose one device")
+        raise SolverError(f"{origin}: training on {len(ids)} GPUs in one process is not implemented: data "
+                          f"parallelism runs one process per GPU, launched by torchrun (torchrun "
+                          f"--nproc_per_node {len(ids)} -m msfnet_caffe train ... --gpu {gpu or 'all'})")
     if not 0 <= ids[0] < torch.cuda.device_count():
         raise SolverError(f"{origin}: there is no CUDA device {ids[0]} ({torch.cuda.device_count()} visible)")
     return torch.device("cuda", ids[0])
@@ -126,22 +156,29 @@ class Solver:
         device: where the nets run; default :func:`select_device` of the solver file.
         weights: weights files to initialise from (Caffe's ``LoadNetWeights``; a name may hold several,
             comma-separated); default the solver's own ``weights`` fields.
+        parallel: the ranks of a data-parallel run (see the module docstring); None: this process alone. The
+            nets must then be on ``parallel.device``.
 
     Attributes: ``spec``, ``net``, ``test_nets``, ``iter`` (updates done), ``current_step``, ``history`` (the
     rule's history blobs, Caffe's order), ``smoothed_loss``, ``test_scores`` (the last test's mean scores per
-    test net: a list of (output name, value)), ``requested_early_exit``.
+    test net: a list of (output name, value)), ``requested_early_exit``, ``parallel``.
     """
 
     def __init__(self, solver: str | os.PathLike | Message | SolverSpec, *, train_feed: Feed | None = None,
                  test_feed: TestFeed | None = None, device: torch.device | str | None = None,
-                 weights: Sequence[str] | None = None):
+                 weights: Sequence[str] | None = None, parallel: DataParallelGroup | None = None):
         self.spec = solver if isinstance(solver, SolverSpec) else read_solver_parameter(solver)
         p = self.spec.params
+        self.parallel = parallel
         log.info("Initializing solver from parameters: \n%s", to_text(self.spec.message).rstrip("\n"))
-        self._check_snapshot_prefix()
+        self._on_main(self._check_snapshot_prefix)  # only rank 0 writes snapshots
         self.device = torch.device(device) if device is not None else select_device(None, self.spec)
+        if parallel is not None and self.device != parallel.device:
+            raise SolverError(f"rank {parallel.rank}: the solver's device {self.device} is not its process "
+                              f"group's device {parallel.device}")
         if p.random_seed >= 0:
-            torch.manual_seed(p.random_seed)
+            # Caffe's Solver::Init: Caffe::set_random_seed(random_seed + solver_rank).
+            torch.manual_seed(p.random_seed + (parallel.rank if parallel is not None else 0))
         else:
             torch.seed()
         seed = torch.initial_seed()
@@ -157,6 +194,8 @@ class Solver:
         self.train_feed = train_feed
         self.test_feed = test_feed
         self._check_feeds()
+        if parallel is not None:
+            self._shard_data_layers()
         self.learnable = self.net.learnable_params()
         for info in self.learnable:
             if info.lr_mult == 0:
@@ -170,6 +209,7 @@ class Solver:
         self._diffs: list[torch.Tensor] | None = None
         self.test_scores: list[list[tuple[str, float]]] = [[] for _ in self.test_nets]
         self.requested_early_exit = False
+        self._snapshot_requested_in_test = False
         self.action_request: Callable[[], SolverAction] | None = None
         self.callbacks: list[Callable[[Solver], None]] = []
         self.load_weights(list(p.weights) if weights is None else weights)
@@ -221,13 +261,45 @@ class Solver:
                                   f"cannot fill: pass {what}= to Solver (Python API) or produce them with DummyData "
                                   f"or data layers")
 
+    def _shard_data_layers(self) -> None:
+        """Each train-net layer with ``shard(rank, world_size)`` (StereoData) reads this rank's share of every
+        global batch. Test nets are not sharded: rank 0 alone tests, on the whole test data (Caffe's root
+        solver)."""
+        for layer in self.net.layers:
+            if callable(getattr(layer, "shard", None)):
+                layer.shard(self.parallel.rank, self.parallel.world_size)
+
+    def _on_main(self, work: Callable[[], object]):
+        """``work()`` here alone, or on rank 0 alone with its failure raised on every rank."""
+        return work() if self.parallel is None else self.parallel.run_on_main(work)
+
+    def _all_parameters(self) -> list[torch.Tensor]:
+        """Every parameter tensor of the train and test nets once (shared ones once), in the same order on
+        every rank."""
+        seen: set[int] = set()
+        found = []
+        for net in [self.net, *self.test_nets]:
+            for layer in net.layers:
+                for blob in layer.blobs:
+                    if id(blob) not in seen:
+                        seen.add(id(blob))
+                        found.append(blob)
+        return found
+
     def load_weights(self, names: Sequence[str]) -> None:
         """Caffe's LoadNetWeights / CopyLayers: each file (names may be comma-separated) is copied into the
-        train net and every test net by layer name (a shape mismatch is a CaffeWeightsError)."""
-        for name in (part for entry in names for part in entry.split(",") if part):
-            log.info("Finetuning from %s", name)
-            for net in [self.net, *self.test_nets]:
-                copy_from(net, name)
+        train net and every test net by layer name (a shape mismatch is a CaffeWeightsError). Data-parallel:
+        rank 0 reads the files, then every parameter is broadcast from it (also with no files: the ranks'
+        random initialisations differ)."""
+        def copy_files() -> None:
+            for name in (part for entry in names for part in entry.split(",") if part):
+                log.info("Finetuning from %s", name)
+                for net in [self.net, *self.test_nets]:
+                    copy_from(net, name)
+
+        self._on_main(copy_files)
+        if self.parallel is not None:
+            self.parallel.broadcast_tensors(self._all_parameters())
 
     # --- state ----------------------------------------------------------------------------------------------
 
@@ -288,7 +360,7 @@ class Solver:
         while self.iter < stop_iter:
             self._clear_param_diffs()
             if p.test_interval and self.iter % p.test_interval == 0 and (self.iter > 0 or p.test_initialization):
-                self.test_all()
+                self._test_all_ranks()
                 if self.requested_early_exit:
                     break
             display = p.display and self.iter % p.display == 0
@@ -296,6 +368,10 @@ class Solver:
             for pass_index in range(p.iter_size):
                 loss = f32(loss + self._forward_backward(pass_index))
             loss = f32(loss / f32(p.iter_size))
+            if self.parallel is not None:
+                # Rank 0's action request is polled before the update here, so that it travels with the loss.
+                request_value = self._requested_action().value if self.parallel.is_main else 0
+                loss, request_value = self.parallel.average_loss_and_action(loss, request_value)
             self._update_smoothed_loss(loss, start_iter)
             if display:
                 lapse = f32(time.perf_counter() - timer)
@@ -304,10 +380,10 @@ class Solver:
                          cpp_float(lapse), p.display, cpp_float(self.smoothed_loss))
                 timer = time.perf_counter()
                 self._iterations_last = self.iter
-                self._log_outputs(self.net, "Train", self._output_values(self.net))
+                self._log_outputs(self.net, "Train", self._train_output_values())
             self.apply_update()
             self.iter += 1
-            request = self._requested_action()
+            request = self._requested_action() if self.parallel is None else SolverAction(request_value)
             if (p.snapshot and self.iter % p.snapshot == 0) or request is SolverAction.SNAPSHOT:
                 self.snapshot()
             for callback in self.callbacks:
@@ -336,10 +412,12 @@ class Solver:
             with torch.no_grad():
                 self._run(self.net, self.train_feed, self.iter, 0)
                 loss = f32(self.net.loss().item()) if self.net.loss_weights else f32(0)
+            if self.parallel is not None:
+                loss, _ = self.parallel.average_loss_and_action(loss, 0)
             self._update_smoothed_loss(loss, start_iter)
             log.info("Iteration %d, loss = %s", self.iter, cpp_float(self.smoothed_loss))
         if p.test_interval and self.iter % p.test_interval == 0:
-            self.test_all()
+            self._test_all_ranks()
         log.info("Optimization Done.")
 
     # --- the update -----------------------------------------------------------------------------------------
@@ -350,8 +428,12 @@ class Solver:
         self._diffs = None
 
     def apply_update(self) -> None:
-        """Caffe's SGDSolver::ApplyUpdate on the gradients of the last forward/backward passes."""
+        """Caffe's SGDSolver::ApplyUpdate on the gradients of the last forward/backward passes (data-parallel:
+        first averaged over the ranks, as Caffe's on_gradients_ready)."""
         p = self.spec.params
+        if self.parallel is not None:
+            self.parallel.average_gradients([info.parameter for info in self.learnable
+                                             if info.parameter.requires_grad])
         rate = self.learning_rate()
         if p.display and self.iter % p.display == 0:
             log.info("Iteration %d, lr = %s", self.iter, cpp_float(rate))
@@ -401,6 +483,17 @@ class Solver:
         return [(name, net.blobs[name].detach().to("cpu", torch.float32).reshape(-1).numpy())
                 for name in sorted(net.outputs)]
 
+    def _train_output_values(self) -> list[tuple[str, np.ndarray]]:
+        """The train net's output values; data-parallel: each value's mean over the ranks (the global batch's
+        loss for a per-sample mean, as the displayed loss)."""
+        outputs = self._output_values(self.net)
+        if self.parallel is None or not outputs:
+            return outputs
+        sizes = [values.size for _, values in outputs]
+        means = self.parallel.average_values(np.concatenate([values for _, values in outputs]))
+        pieces = np.split(means.astype(np.float32), np.cumsum(sizes)[:-1])
+        return [(name, piece) for (name, _), piece in zip(outputs, pieces)]
+
     @staticmethod
     def _log_outputs(net: Net, kind: str, outputs: list[tuple[str, np.ndarray]]) -> None:
         index = 0
@@ -410,6 +503,19 @@ class Solver:
                 loss = f" (* {cpp_float(weight)} = {cpp_float(weight * f32(value))} loss)" if weight else ""
                 log.info("    %s net output #%d: %s = %s%s", kind, index, name, cpp_float(value), loss)
                 index += 1
+
+    def _test_all_ranks(self) -> None:
+        """TestAll on rank 0 alone (Caffe's root solver), while the others wait; then every rank learns whether a
+        stop or a snapshot was requested during the test, and a snapshot requested then is taken (by all)."""
+        if self.parallel is None:
+            self.test_all()
+            return
+        if self.parallel.is_main:
+            self.test_all()
+        stop, snapshot = self.parallel.broadcast_object((self.requested_early_exit, self._snapshot_requested_in_test))
+        self.requested_early_exit, self._snapshot_requested_in_test = stop, False
+        if snapshot:
+            self.snapshot()
 
     def test_all(self) -> None:
         """Caffe's TestAll: every test net, unless a stop was requested."""
@@ -429,7 +535,9 @@ class Solver:
         for i in range(iterations):
             request = self._requested_action()
             while request is not SolverAction.NONE:
-                if request is SolverAction.SNAPSHOT:
+                if request is SolverAction.SNAPSHOT and self.parallel is not None:
+                    self._snapshot_requested_in_test = True  # a snapshot is collective: taken after the test
+                elif request is SolverAction.SNAPSHOT:
                     self.snapshot()
                 elif request is SolverAction.STOP:
                     self.requested_early_exit = True
@@ -458,9 +566,14 @@ class Solver:
     def _snapshot_filename(self, extension: str) -> str:
         return f"{self.spec.snapshot_prefix}_iter_{self.iter}{extension}"
 
-    def snapshot(self) -> SnapshotFiles:
+    def snapshot(self) -> SnapshotFiles | None:
         """Caffe's Snapshot: ``<prefix>_iter_<iter>.caffemodel`` (weights, plus the diffs with
-        ``snapshot_diff``), the side file and ``.solverstate``, each written atomically."""
+        ``snapshot_diff``), the side file and ``.solverstate``, each written atomically. Data-parallel: rank 0
+        gathers every rank's random and data state and writes the files; the other ranks return None."""
+        rank_states = None if self.parallel is None else self.parallel.gather_objects(local_resume_state(self))
+        return self._on_main(lambda: self._write_snapshot(rank_states))
+
+    def _write_snapshot(self, rank_states: list[dict] | None) -> SnapshotFiles:
         model_filename = self._snapshot_filename(".caffemodel")
         log.info("Snapshotting to binary proto file %s", model_filename)
         layers = to_caffe_layers(self.net)
@@ -470,7 +583,7 @@ class Solver:
         write_caffemodel(model_filename, layers, name=self.net.name or None, write_diff=write_diff)
         state_filename = self._snapshot_filename(".solverstate")
         side_filename = resume_state_path(state_filename)
-        write_resume_state(side_filename, self, model_filename)
+        write_resume_state(side_filename, self, model_filename, rank_states)
         log.info("Snapshotting solver state to binary proto file %s", state_filename)
         history = [h.detach().to("cpu", torch.float32) for h in self.history]
         write_solverstate(state_filename, SolverState(iter=self.iter, learned_net=model_filename, history=history,
@@ -487,8 +600,23 @@ class Solver:
     def restore(self, state_file: str | os.PathLike) -> None:
         """Caffe's Restore of a ``.solverstate`` (written by Caffe or by this solver): iteration, weights
         (``learned_net``, resolved against the current directory as Caffe does), ``current_step``, history;
-        then the side file when there is one."""
+        then the side file when there is one. Data-parallel: rank 0 reads the files (they need to exist only
+        there) and every rank gets the same iteration, weights and history, and its own part of the side file."""
         path = os.fspath(state_file)
+        side = self._on_main(lambda: self._restore_from_files(path))
+        rank, world_size = 0, 1
+        if self.parallel is not None:
+            rank, world_size = self.parallel.rank, self.parallel.world_size
+            self.iter, self.schedule.current_step, side = self.parallel.broadcast_object(
+                (self.iter, self.schedule.current_step, side))
+            self.parallel.broadcast_tensors(self._all_parameters() + list(self.history))
+        if side is not None:
+            side_path, state = side
+            apply_resume_state(side_path, state, self, rank, world_size)
+            log.info("Restored the random-number and data-layer state from %s", side_path)
+
+    def _restore_from_files(self, path: str) -> tuple[str, dict] | None:
+        """Restores the ``.solverstate`` here; returns (path, contents) of its side file, None without one."""
         if path.endswith(".h5"):
             raise SolverError(f"{path}: HDF5 solver states are not supported (only BINARYPROTO .solverstate)")
         state = read_solverstate(path)
@@ -515,7 +643,6 @@ class Solver:
                 history.copy_(torch.from_numpy(np.ascontiguousarray(saved)).reshape(history.shape))
         side = resume_state_path(path)
         if os.path.isfile(side):
-            read_resume_state(side, self)
-            log.info("Restored the random-number and data-layer state from %s", side)
-        else:
-            log.info("%s has no %s: random numbers and data layers start afresh (as in Caffe)", path, side)
+            return side, load_resume_state(side, self.iter)
+        log.info("%s has no %s: random numbers and data layers start afresh (as in Caffe)", path, side)
+        return None

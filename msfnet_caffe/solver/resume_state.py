@@ -26,6 +26,13 @@ for bit, every snapshot ``<prefix>_iter_<N>.solverstate`` gets a JSON companion 
 A layer takes part in the data-state protocol by having both ``data_state() -> dict`` (JSON-serialisable) and
 ``load_data_state(state: dict)``. A real Caffe ``.solverstate`` has no side file: the run then continues with
 fresh random and data state, as Caffe's would (logged).
+
+Data-parallel runs (:mod:`.distributed`): ``"rng"`` and ``"nets"`` are rank 0's; the file adds
+``"world_size": W`` and ``"other_ranks": [{"rng": ..., "nets": ...} of rank 1, ..., rank W - 1]`` (their random
+streams differ: rank r seeds with random_seed + r). Resumed by W ranks, rank r takes its own entry. Resumed by
+another number of ranks, every rank takes rank 0's data-layer state (StereoData's counts the items of all ranks,
+so it is valid for any W) and rank r < W_saved its own random state, while the ranks that have none keep their
+fresh one; that is logged, since the run then differs from the uninterrupted one.
 """
 from __future__ import annotations
 
@@ -33,13 +40,15 @@ import base64
 import json
 import logging
 import random
+from collections.abc import Sequence
 
 import numpy as np
 import torch
 
 from msfnet_caffe.caffemodel import _atomic_write
 
-__all__ = ["FORMAT", "VERSION", "ResumeStateError", "read_resume_state", "resume_state_path", "write_resume_state"]
+__all__ = ["FORMAT", "VERSION", "ResumeStateError", "apply_resume_state", "load_resume_state", "local_resume_state",
+           "read_resume_state", "resume_state_path", "write_resume_state"]
 
 log = logging.getLogger("msfnet_caffe.solver")
 
@@ -87,16 +96,12 @@ def _nets(solver) -> dict:
     return {"train": solver.net, **{f"test#{i}": net for i, net in enumerate(solver.test_nets)}}
 
 
-def write_resume_state(path: str, solver, learned_net: str) -> None:
-    """Writes the side file of ``solver`` (its ``iter``, ``net``, ``test_nets``, ``device``) atomically."""
+def local_resume_state(solver) -> dict:
+    """What this process needs to continue exactly: ``{"rng": ..., "nets": ...}`` of the side file."""
     numpy_state = np.random.get_state()
     python_state = random.getstate()
     cuda = solver.device.type == "cuda"
-    state = {
-        "format": FORMAT,
-        "version": VERSION,
-        "iter": solver.iter,
-        "learned_net": learned_net,
+    return {
         "rng": {
             "torch": _encode(torch.get_rng_state()),
             "torch_cuda": _encode(torch.cuda.get_rng_state(solver.device)) if cuda else None,
@@ -107,6 +112,16 @@ def write_resume_state(path: str, solver, learned_net: str) -> None:
         },
         "nets": {key: _net_state(net) for key, net in _nets(solver).items()},
     }
+
+
+def write_resume_state(path: str, solver, learned_net: str, rank_states: Sequence[dict] | None = None) -> None:
+    """Writes the side file of ``solver`` (its ``iter``, ``net``, ``test_nets``, ``device``) atomically;
+    ``rank_states``: every rank's :func:`local_resume_state`, in rank order, for a data-parallel run."""
+    ranks = list(rank_states) if rank_states is not None else [local_resume_state(solver)]
+    state = {"format": FORMAT, "version": VERSION, "iter": solver.iter, "learned_net": learned_net, **ranks[0]}
+    if len(ranks) > 1:
+        state["world_size"] = len(ranks)
+        state["other_ranks"] = ranks[1:]
     try:
         text = json.dumps(state, allow_nan=False)
     except (TypeError, ValueError) as error:
@@ -114,9 +129,8 @@ def write_resume_state(path: str, solver, learned_net: str) -> None:
     _atomic_write(path, [text.encode("utf-8")])
 
 
-def read_resume_state(path: str, solver) -> None:
-    """Restores the RNGs and the data layers' state of ``solver`` from its side file (after the
-    ``.solverstate``: the iteration must agree)."""
+def load_resume_state(path: str, iteration: int) -> dict:
+    """The side file's contents, checked: its format, version and iteration (that of the ``.solverstate``)."""
     try:
         with open(path, encoding="utf-8") as file:
             state = json.load(file)
@@ -127,28 +141,66 @@ def read_resume_state(path: str, solver) -> None:
     if state.get("version") != VERSION:
         raise ResumeStateError(f"{path}: resume state version {state.get('version')!r}, this program reads "
                                f"version {VERSION}")
-    if state["iter"] != solver.iter:
-        raise ResumeStateError(f"{path}: written at iteration {state['iter']}, but the solver state is at "
-                               f"iteration {solver.iter}")
+    if state.get("iter") != iteration:
+        raise ResumeStateError(f"{path}: written at iteration {state.get('iter')}, but the solver state is at "
+                               f"iteration {iteration}")
+    world_size = state.get("world_size", 1)
+    others = state.get("other_ranks", [])
+    if (not isinstance(world_size, int) or isinstance(world_size, bool) or world_size < 1
+            or not isinstance(others, list) or len(others) != world_size - 1):
+        raise ResumeStateError(f"{path}: world_size {world_size!r} does not fit the {len(others)} entries of "
+                               f"other_ranks (one per rank after rank 0)")
+    return state
+
+
+def read_resume_state(path: str, solver) -> None:
+    """Restores the RNGs and the data layers' state of ``solver`` from its side file (after the
+    ``.solverstate``: the iteration must agree)."""
+    apply_resume_state(path, load_resume_state(path, solver.iter), solver)
+
+
+def apply_resume_state(path: str, state: dict, solver, rank: int = 0, world_size: int = 1) -> None:
+    """Restores rank ``rank``'s (of ``world_size``) random and data-layer state from a :func:`load_resume_state`
+    (``path`` names the file in messages; see the module docstring for another number of ranks)."""
+    saved_world = state.get("world_size", 1)
+    parts = [state, *state.get("other_ranks", [])]
+    if saved_world == world_size:
+        own, data_source = parts[rank], parts[rank]
+    else:
+        if rank == 0:
+            fresh = f"; ranks {saved_world} to {world_size - 1} draw fresh random numbers" if world_size > \
+                saved_world else ""
+            log.warning("%s was written by %d ranks and is resumed by %d: the data continues where it stopped%s, "
+                        "so the run differs from the uninterrupted one", path, saved_world, world_size, fresh)
+        own = parts[rank] if rank < saved_world else None
+        data_source = parts[0]
     try:
-        rng = state["rng"]
-        torch.set_rng_state(_decode(rng["torch"]))
-        if rng["torch_cuda"] is not None and solver.device.type == "cuda":
-            torch.cuda.set_rng_state(_decode(rng["torch_cuda"]), solver.device)
-        numpy_state = rng["numpy"]
-        keys = np.frombuffer(base64.b64decode(numpy_state["keys"]), dtype="<u4").astype(np.uint32)
-        np.random.set_state(("MT19937", keys, numpy_state["pos"], numpy_state["has_gauss"],
-                             numpy_state["cached_gaussian"]))
-        version, internal, gauss_next = rng["python"]
-        random.setstate((version, tuple(internal), gauss_next))
-        nets = state["nets"]
-    except (KeyError, TypeError, ValueError, RuntimeError) as error:
+        if own is not None:
+            _restore_rng(own["rng"], solver)
+        nets = {key: (own["nets"].get(key) if own is not None else None, data_source["nets"].get(key))
+                for key in _nets(solver)}
+    except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as error:
         raise ResumeStateError(f"{path}: damaged random-number state ({type(error).__name__}: {error})") from None
     for key, net in _nets(solver).items():
-        _restore_net(path, key, net, nets.get(key))
+        generators, data = nets[key]
+        if own is not None:
+            _restore_generators(path, key, net, generators)
+        _restore_data(path, key, net, data)
 
 
-def _restore_net(path: str, key: str, net, saved: dict | None) -> None:
+def _restore_rng(rng: dict, solver) -> None:
+    torch.set_rng_state(_decode(rng["torch"]))
+    if rng["torch_cuda"] is not None and solver.device.type == "cuda":
+        torch.cuda.set_rng_state(_decode(rng["torch_cuda"]), solver.device)
+    numpy_state = rng["numpy"]
+    keys = np.frombuffer(base64.b64decode(numpy_state["keys"]), dtype="<u4").astype(np.uint32)
+    np.random.set_state(("MT19937", keys, numpy_state["pos"], numpy_state["has_gauss"],
+                         numpy_state["cached_gaussian"]))
+    version, internal, gauss_next = rng["python"]
+    random.setstate((version, tuple(internal), gauss_next))
+
+
+def _restore_generators(path: str, key: str, net, saved: dict | None) -> None:
     if saved is None:
         log.warning("%s: no state for net %s: its generators and data layers start afresh", path, key)
         return
@@ -160,6 +212,12 @@ def _restore_net(path: str, key: str, net, saved: dict | None) -> None:
                         path, key, name)
             continue
         layer.generator.set_state(_decode(encoded))
+
+
+def _restore_data(path: str, key: str, net, saved: dict | None) -> None:
+    if saved is None:
+        return  # warned about with the generators (or a resume by another number of ranks, warned about)
+    layers = dict(zip(net.layer_names, net.layers))
     data = saved.get("data", {})
     for name, layer in layers.items():
         if not _has_data_state(layer):
