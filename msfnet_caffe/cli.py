@@ -27,6 +27,10 @@ errors exit with argparse's code 2. ``-v`` shows the net's INFO log (Caffe's set
 
 ``msfnet-caffe train --solver S.prototxt [--weights W[,W2]] [--snapshot X.solverstate] [--gpu N|all|cpu]`` is
 Caffe's ``caffe train``; its logic is in :mod:`msfnet_caffe.train`.
+
+``msfnet-caffe test`` (``caffe test`` for stereo: a deploy net and / or SGBM / BM on a dataset or pair list, the
+paper's tables, a CSV) is :mod:`msfnet_caffe.evaluate`; ``msfnet-caffe infer`` (disparity files, pictures, the
+KITTI submission) is :mod:`msfnet_caffe.predict`.
 """
 from __future__ import annotations
 
@@ -155,10 +159,13 @@ def _add_draw_command(commands) -> None:
 def _cmd_train(args: argparse.Namespace, out) -> None:
     from msfnet_caffe.train import train
 
+    # Under torchrun only rank 0 reads the solver state (and sends it to the others): check it there alone.
+    reads_state = os.environ.get("RANK", "0") == "0"
     train(str(_require_file(args.solver, "solver")), weights=[args.weights] if args.weights else [],
-          snapshot=str(_require_file(args.snapshot, "solver state")) if args.snapshot else None, gpu=args.gpu,
+          snapshot=str(_require_file(args.snapshot, "solver state")) if args.snapshot and reads_state
+          else args.snapshot, gpu=args.gpu,
           sigint_effect=args.sigint_effect, sighup_effect=args.sighup_effect, progress=args.progress,
-          quiet=args.quiet)
+          quiet=args.quiet, collective_timeout=args.collective_timeout)
 
 
 def _add_train_command(commands) -> None:
@@ -179,6 +186,9 @@ def _add_train_command(commands) -> None:
                        help="what SIGINT (Ctrl-C) does (default: stop)")
     train.add_argument("--sighup_effect", "--sighup-effect", choices=list(EFFECTS), default="snapshot",
                        help="what SIGHUP does (default: snapshot)")
+    train.add_argument("--collective_timeout", "--collective-timeout", type=float, metavar="MINUTES",
+                       help="under torchrun: how long a rank waits for the others, e.g. during rank 0's test passes "
+                            "(default: torch's, 30 min for gloo, 10 for NCCL)")
     train.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
                        help="show the progress line (iter/s, ETA) on stderr (default: only on a terminal)")
     train.add_argument("-q", "--quiet", action="store_true", help="log warnings and errors only")
@@ -275,6 +285,7 @@ def _add_demo_command(commands) -> None:
 
 def _cmd_test(args: argparse.Namespace, out) -> None:
     from msfnet_caffe.evaluate import (
+        check_csv_path,
         classical_max_disparity_for,
         dataset_samples,
         evaluate,
@@ -292,20 +303,25 @@ def _cmd_test(args: argparse.Namespace, out) -> None:
         raise _Failure("--root, --split, --list-file and --pass go with --dataset, not with --pairs")
     if args.iterations is not None and args.iterations < 1:
         raise _Failure(f"--iterations must be at least 1, got {args.iterations}")
-    names = parse_method_names(args.method, have_model=args.model is not None)
+    names = parse_method_names(args.method, have_model=args.model is not None, have_weights=args.weights is not None)
     model = _require_file(args.model, "model") if args.model else None
     weights = _require_file(args.weights, "weights") if args.weights else None
     if args.dataset is not None:
         opened = open_dataset(args.dataset, args.root, split=args.split, list_file=args.list_file, pass_=args.pass_)
-        samples = dataset_samples(opened.dataset, args.iterations)
-        title, protocol_name = opened.description, opened.protocol
-        total = min(len(opened.dataset), args.iterations or len(opened.dataset))
+        title, protocol_name, count = opened.description, opened.protocol, len(opened.dataset)
     else:
         entries = read_pair_list(_require_file(args.pairs, "pair list"))
-        samples, title, protocol_name = pair_samples(entries, args.iterations), f"pair list {args.pairs}", "sceneflow"
-        total = min(len(entries), args.iterations or len(entries))
+        title, protocol_name, count = f"pair list {args.pairs}", "sceneflow", len(entries)
     protocol = make_protocol(protocol_name, max_disparity=args.max_disparity, full_range=args.full_range,
                              interpolate=not args.no_interpolate)
+    if args.csv is not None:
+        check_csv_path(args.csv)
+    # Both check every file of the chosen samples now, before a long run.
+    if args.dataset is not None:
+        samples = dataset_samples(opened.dataset, args.iterations)
+    else:
+        samples = pair_samples(entries, args.iterations)
+    total = min(count, args.iterations or count)
     classical_max = args.classical_max_disparity or classical_max_disparity_for(protocol)
     methods = make_methods(names, model=model, weights=weights, device=resolve_device(args.gpu),
                            classical_max_disparity=classical_max)
@@ -369,15 +385,16 @@ def _cmd_infer(args: argparse.Namespace, out) -> None:
         raise _Failure(f"expected two images, LEFT RIGHT, got {len(args.images)}")
     if args.gt is not None and not args.images:
         raise _Failure("--gt goes with LEFT RIGHT (a pair list takes ground truth as its third column)")
-    if (args.left_dir is None) != (args.right_dir is None) or (args.gt_dir is not None and args.left_dir is None):
-        raise _Failure("--left-dir and --right-dir go together (--gt-dir with them)")
+    if (args.left_dir is None) != (args.right_dir is None) or (args.left_dir is None and (
+            args.gt_dir is not None or args.pattern != "*")):
+        raise _Failure("--left-dir and --right-dir go together (--gt-dir and --pattern with them)")
     if (args.kitti_submission is None) != (args.kitti_root is None):
         raise _Failure("--kitti-submission DIR and --kitti-root ROOT go together")
     if args.kitti_submission is None and args.out is None:
         raise _Failure("--out DIR is required (where the disparity files go)")
     if args.kitti_submission is not None and (args.out is not None or args.figure):
         raise _Failure("--kitti-submission writes DIR/disp_0 only: drop --out / --figure")
-    names = parse_method_names(args.method, have_model=args.model is not None)
+    names = parse_method_names(args.method, have_model=args.model is not None, have_weights=args.weights is not None)
     if len(names) != 1:
         raise _Failure(f"infer runs one method at a time, got {', '.join(names)}")
     model = _require_file(args.model, "model") if args.model else None
@@ -394,7 +411,7 @@ def _cmd_infer(args: argparse.Namespace, out) -> None:
     elif args.pairs is not None:
         entries = read_pair_list(_require_file(args.pairs, "pair list"))
     else:
-        entries = pairs_from_dirs(args.left_dir, args.right_dir, args.gt_dir)
+        entries = pairs_from_dirs(args.left_dir, args.right_dir, args.gt_dir, args.pattern)
     infer(entries, method, args.out, figure=args.figure, max_disparity=args.max_disparity, color_max=args.color_max,
           interpolate=not args.no_interpolate, progress=args.progress, out=out)
 
@@ -417,6 +434,8 @@ def _add_infer_command(commands) -> None:
     infer.add_argument("--left-dir", metavar="DIR", help="left images (each with the same file name in --right-dir)")
     infer.add_argument("--right-dir", metavar="DIR", help="right images")
     infer.add_argument("--gt-dir", metavar="DIR", help="ground truth NAME.pfm or NAME.png for --left-dir's images")
+    infer.add_argument("--pattern", default="*", metavar="GLOB",
+                       help="--left-dir's files to use (default: every image; e.g. '*_10.png' for KITTI)")
     infer.add_argument("--out", metavar="DIR", help="the output folder (created)")
     infer.add_argument("--figure", action="store_true", help="also write NAME_figure.png (left, disparity, error)")
     infer.add_argument("--max-disparity", type=float, metavar="D",

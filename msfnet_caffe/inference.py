@@ -127,4 +127,9 @@ class DisparityPredictor:
 
         with torch.no_grad():
             out = net(**{self.left_blob: blob(left), self.right_blob: blob(right)})[self.output_blob]
+        if out.dim() != 4 or tuple(out.shape[:2]) != (1, 1) or tuple(out.shape[2:]) != padded:
+            # Cropping a lower-resolution or multi-channel output would silently give a wrong map.
+            raise ValueError(f"{self.model_path}: output blob '{self.output_blob}' is {list(out.shape)} for inputs "
+                             f"of {padded[0]}x{padded[1]}; a disparity predictor needs [1, 1, {padded[0]}, "
+                             f"{padded[1]}] (full resolution, one channel)")
         return out[0, 0, :height, :width].float().cpu().numpy()

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from msfnet_caffe import models
 from msfnet_caffe.cli import main
 from msfnet_caffe.draw import DrawError, draw, net_to_dot
 from msfnet_caffe.net import Net
@@ -90,8 +91,9 @@ def test_draw_renders_with_graphviz_or_says_it_is_missing(net, tmp_path, monkeyp
 
 def test_draw_command_on_msfnet(tmp_path, capsys):
     out = tmp_path / "msfnet.dot"
-    assert main(["draw", "--model", str(REPO / "prototxt" / "msfnet_train.prototxt"), "--phase", "train",
-                 str(out)]) == 0
+    model = tmp_path / "msfnet_train.prototxt"  # with Input layers instead of StereoData: no data needed
+    model.write_text(models.render("msfnet_train.prototxt", data=None))
+    assert main(["draw", "--model", str(model), "--phase", "train", str(out)]) == 0
     assert "Drawing net 'msfnet' (TRAIN" in capsys.readouterr().out
     nodes, edges = nodes_and_edges(out.read_text())
     labels = [label.split("\\n")[0] for label in nodes.values()]

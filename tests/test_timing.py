@@ -48,7 +48,8 @@ def test_layer_by_layer_backward_gives_autograds_gradients(model):
     if model == "branches":
         net = Net(NET, "TRAIN", seed=3)
     else:
-        net = Net(models.render("msfnet_1stack_train.prototxt", batch=1, height=128, width=128), "TRAIN", seed=3)
+        net = Net(models.render("msfnet_1stack_train.prototxt", data=None, batch=1, height=128,
+                                        width=128), "TRAIN", seed=3)
     feeds = random_feeds(net, seed=1)
     expected = reference_gradients(net, feeds)
     report = time_net(net, iterations=1, feeds=feeds)
