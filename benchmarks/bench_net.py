@@ -138,7 +138,8 @@ def peak_rss_kib() -> int:
 
 def peak_memory_child(args) -> None:
     """Run in a subprocess: prints the peak RSS (KiB) after setup and after one forward + backward."""
-    net = Net(models.render("msfnet_train.prototxt", batch=args.batch, height=args.height, width=args.width),
+    net = Net(models.render("msfnet_train.prototxt", data=None, batch=args.batch, height=args.height,
+                             width=args.width),
               "TRAIN", seed=1)
     feeds = feeds_for(net)
     base = peak_rss_kib()
@@ -168,7 +169,7 @@ def main() -> None:
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {platform.processor() or platform.machine()}"
           f", load average {os.getloadavg()[0]:.2f}")
     print(f"MSFNet (prototxt/msfnet_*.prototxt) at {args.batch} x 3 x {args.height} x {args.width}, float32, CPU")
-    train = Net(models.render("msfnet_train.prototxt", **sizes), "TRAIN", seed=1)
+    train = Net(models.render("msfnet_train.prototxt", data=None, **sizes), "TRAIN", seed=1)
     deploy = Net(models.render("msfnet_deploy.prototxt", **sizes), "TEST", seed=1)
     feeds = feeds_for(train)
     deploy_feeds = {k: v for k, v in feeds.items() if k in deploy.fed_blobs}
@@ -202,6 +203,9 @@ def main() -> None:
     net_times, direct_times = [], []
     for _ in range(args.repeats):  # alternate, so slow drifts of the machine load hit both
         net_times += timed(net_step, 1)
+        # The Net keeps the last pass's blobs (for inspection, as Caffe's); release them, untimed, so the direct
+        # run does not start with 3 GB more held than the Net's own runs do.
+        train.blobs, train.blob_history = {}, {}
         direct_times += timed(direct_step, 1)
     results["net_forward"] = summary(forward_times)
     results["net_forward_backward"] = summary(net_times)

@@ -16,7 +16,8 @@
 Gradients come from autograd wherever they are asked for, so ``force_backward`` is accepted and changes
 nothing. Where Caffe would insert a Split layer (a blob value read by several layers), each reader gets its own
 alias of the value, recorded under Caffe's split blob name (``<blob>_<producer>_<top index>_split_<k>``) in
-``blob_history``, so each branch's gradient can be read as in Caffe.
+``blob_history``, so each branch's gradient can be read as in Caffe (with ``keep_history=True``; by default the
+readers share the value and autograd sums their gradients, as Caffe's Split backward does).
 
 Shape inference runs at build time and logs Caffe's lines (``Top shape: 2 6 9 11 (1188)``). Every error is a
 SchemaError or LayerError that names the file, line and column, and the layer and blob concerned.
@@ -93,14 +94,18 @@ class Net(nn.Module):
     """A Caffe network built from prototxt (a path, prototxt text, or a parsed Message).
 
     ``forward(**feeds)`` takes the fed blobs by name (net inputs and Input layers' tops) and returns the output
-    blobs by name; afterwards ``blobs`` holds every blob of that pass (its last value) and ``blob_history`` every
-    value a blob name was bound to, in order (more than one for in-place layers). ``layers`` / ``layer_names`` are in
+    blobs by name; afterwards ``blobs`` holds every blob of that pass (its last value) and, with
+    ``keep_history=True``, ``blob_history`` every value a blob name was bound to, in order (more than one for
+    in-place layers) and the split readers' aliases (else it is empty). ``layers`` / ``layer_names`` are in
     execution order, ``params[layer]`` is the layer's list of Caffe blobs (weight, bias) in Caffe's shapes.
     """
 
     def __init__(self, model: str | Path | Message, phase: Phase | str = Phase.TEST, *, level: int = 0,
-                 stages: Iterable[str] = (), seed: int | None = None):
+                 stages: Iterable[str] = (), seed: int | None = None, keep_history: bool = False):
         super().__init__()
+        # Every value of every blob and the split readers' own views (tests, debugging); off by default, since
+        # holding the values an in-place layer replaced costs memory and time that Caffe does not spend.
+        self.keep_history = keep_history
         message = self._load(model)
         net = net_parameter_schema().read(message)
         self.name = net.name
@@ -321,7 +326,7 @@ class Net(nn.Module):
             bottoms = []
             for i, name in enumerate(spec.bottoms):
                 value = blobs[name]
-                split = self._split_names.get((layer_index, i))
+                split = self._split_names.get((layer_index, i)) if self.keep_history else None
                 if split is not None:
                     value = value.view_as(value)  # this reader's own node: its gradient is the branch's
                     history[split] = [value]
@@ -329,9 +334,10 @@ class Net(nn.Module):
             outputs = layer(*bottoms)
             for top, value in zip(spec.tops, outputs):
                 blobs[top] = value
-                history.setdefault(top, []).append(value)
+                if self.keep_history:
+                    history.setdefault(top, []).append(value)
         self.blobs = blobs
-        self.blob_history = history
+        self.blob_history = history if self.keep_history else {}
         return {name: blobs[name] for name in self.outputs}
 
     def loss(self, outputs: Mapping[str, torch.Tensor] | None = None) -> torch.Tensor:

@@ -164,6 +164,9 @@ def time_net(net, iterations: int = 50, feeds: dict[str, torch.Tensor] | None = 
     timings = [LayerTime(name, layer.spec.type) for name, layer in zip(net.layer_names, net.layers)]
     producers = _producers(net)
     recorder = _Recorder(net)
+    # Each reader of a shared blob gets its own alias node (the Net's split views), so one layer's
+    # autograd.grad never runs into another reader's part of the graph.
+    keep_history, net.keep_history = net.keep_history, True
     try:
         log("Performing Forward")
         net.zero_grad(set_to_none=True)
@@ -192,6 +195,7 @@ def time_net(net, iterations: int = 50, feeds: dict[str, torch.Tensor] | None = 
             log(f"Iteration: {i} forward-backward time: {iteration_s[-1] * MS:.5g} ms.")
         total = time.perf_counter() - begin
     finally:
+        net.keep_history = keep_history
         recorder.remove()
         recorder.calls.clear()
     return TimingReport(iterations, initial, iteration_s, forward_s, backward_s, timings, total)

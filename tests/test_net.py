@@ -31,7 +31,7 @@ def load_weights(net: Net, case) -> None:
 def test_golden_case(case):
     missing = case.layer_types() - set(registered_types()) - {"Split"}
     assert not missing, f"layer types not implemented: {missing}"
-    net = Net(case.net, "TEST")
+    net = Net(case.net, "TEST", keep_history=True)
     split_blobs = set(case.meta["internal_split_blobs"])
     expected_shapes = {name: tuple(shape) for name, shape in case.meta["blob_shapes"].items()
                        if name not in split_blobs}
@@ -153,3 +153,18 @@ def test_net_level_inputs_and_feeding_errors():
         net(a=torch.ones(1, 2, 3))
     with pytest.raises(NetError, match="1 inputs need 4 input_dim values, got 3"):
         Net('input: "a" input_dim: 1 input_dim: 2 input_dim: 3')
+
+
+def test_history_is_kept_only_when_asked_and_changes_no_gradient():
+    (case,) = [c for c in LAYER_CASES if c.name == "dispnet_mini"]  # in-place ReLUs and a split blob
+    grads = []
+    for keep in (False, True):
+        net = Net(case.net, "TEST", keep_history=keep)
+        load_weights(net, case)
+        feeds = {name: torch.tensor(case.arrays[f"input/{name}"], requires_grad=True) for name in net.fed_blobs}
+        outputs = net(**feeds)
+        sum(v.sum() for v in outputs.values()).backward()
+        assert bool(net.blob_history) == keep and set(net.outputs) <= set(net.blobs)
+        grads.append([feeds[name].grad for name in sorted(feeds)] + [p.grad for p in net.parameters()])
+    for a, b in zip(*grads):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
