@@ -15,9 +15,9 @@ from __future__ import annotations
 import os
 import shutil
 import subprocess
-import tempfile
 from pathlib import Path
 
+from msfnet_caffe.atomic import write_atomically
 from msfnet_caffe.layers.base import shape_str
 
 __all__ = ["DrawError", "RANKDIRS", "draw", "net_to_dot"]
@@ -128,15 +128,5 @@ def draw(net, output: str | os.PathLike, *, rankdir: str = "LR", shapes: bool = 
         data = result.stdout
     else:
         data = text.encode()
-    descriptor, temporary = tempfile.mkstemp(prefix=f".{output.name}.", dir=output.parent or ".")
-    try:
-        with os.fdopen(descriptor, "wb") as handle:
-            handle.write(data)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(temporary, 0o666 & ~umask)  # mkstemp's 0600 would make the picture private
-        os.replace(temporary, output)
-    except BaseException:
-        os.unlink(temporary)
-        raise
+    write_atomically(output, data)
     return output

@@ -32,7 +32,6 @@ import io
 import math
 import os
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -41,6 +40,7 @@ from typing import TextIO
 
 import numpy as np
 
+from msfnet_caffe.atomic import write_atomically
 from msfnet_caffe.data.datasets import KITTI2015, FlyingThings3D, StereoDataset, SyntheticStereo
 from msfnet_caffe.data.formats import DataError
 from msfnet_caffe.metrics import (
@@ -421,15 +421,4 @@ def write_csv(path: str | os.PathLike, rows: Sequence[dict]) -> None:
             raise ValueError(f"{path}: rows have different columns: {list(row)} vs {columns}")
         writer.writerow([_csv_value(row[column]) for column in columns])
     path = check_csv_path(path)
-    fd, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as file:
-            file.write(buffer.getvalue())
-        umask = os.umask(0o022)
-        os.umask(umask)
-        os.chmod(temporary, 0o666 & ~umask)  # mkstemp's 0o600 is not what a plain open would give
-        os.replace(temporary, path)
-    except BaseException:
-        if os.path.exists(temporary):
-            os.unlink(temporary)
-        raise
+    write_atomically(path, buffer.getvalue().encode("utf-8"))

@@ -23,10 +23,11 @@ import io
 import math
 import os
 import re
-import tempfile
 from dataclasses import dataclass, field
 from datetime import datetime, timedelta
 from pathlib import Path
+
+from msfnet_caffe.atomic import atomic_path, write_atomically
 
 __all__ = ["LogTable", "TrainingLog", "parse_log", "plot_log", "write_csv"]
 
@@ -115,13 +116,6 @@ def parse_log(path: str | os.PathLike) -> TrainingLog:
     return TrainingLog(train, test)
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    descriptor, temporary = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    with os.fdopen(descriptor, "w", newline="") as handle:
-        handle.write(text)
-    os.replace(temporary, path)
-
-
 def write_csv(table: LogTable, path: str | os.PathLike) -> Path:
     """One CSV with the table's columns (a value the row lacks, or NaN, is empty), written atomically."""
     path = Path(path)
@@ -131,7 +125,7 @@ def write_csv(table: LogTable, path: str | os.PathLike) -> Path:
     for row in table.rows:
         values = [row.get(name) for name in table.columns]
         writer.writerow(["" if v is None or (isinstance(v, float) and math.isnan(v)) else v for v in values])
-    _atomic_write_text(path, buffer.getvalue())
+    write_atomically(path, buffer.getvalue().encode("utf-8"))
     return path
 
 
@@ -168,13 +162,9 @@ def plot_log(log: TrainingLog, path: str | os.PathLike, title: str = "") -> Path
     if title:
         figure.suptitle(title)
     figure.tight_layout()
-    descriptor, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
-    os.close(descriptor)
     try:
-        figure.savefig(temporary, dpi=100)
-        os.replace(temporary, path)
+        with atomic_path(path, suffix=".png") as temporary:
+            figure.savefig(temporary, dpi=100)
     finally:
         plt.close(figure)
-        if os.path.exists(temporary):
-            os.unlink(temporary)
     return path

@@ -19,13 +19,13 @@ covers KITTI's 0 = missing).
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Sequence
 
 import cv2
 import numpy as np
 import torch
 
+from msfnet_caffe.atomic import write_atomically
 from msfnet_caffe.metrics import as_disparity_batch, valid_ground_truth
 
 __all__ = [
@@ -315,26 +315,7 @@ def write_image(path, image) -> None:
         raise ValueError(f"{path}: OpenCV cannot write this format ({extension or 'no extension'}): {error}") from None
     if not ok:
         raise ValueError(f"{path}: OpenCV failed to encode the image as {extension}")
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(encoded.tobytes())
-        os.chmod(tmp, _new_file_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-
-
-def _new_file_mode() -> int:
-    """The mode ``open`` would give a new file (mkstemp's is 0o600)."""
-    umask = os.umask(0o022)
-    os.umask(umask)
-    return 0o666 & ~umask
+    write_atomically(path, encoded.tobytes())
 
 
 def write_figure(path, rows: Sequence[Sequence[np.ndarray]], *, labels: Sequence[str] | None = FIG4_LABELS,

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import torch
 
+import msfnet_caffe.atomic
 from msfnet_caffe import caffemodel as cm
 from msfnet_caffe.caffemodel import (
     CaffeLayer,
@@ -650,7 +651,7 @@ def _record_temp_files(monkeypatch):
         made.append(name)
         return fd, name
 
-    monkeypatch.setattr(cm.tempfile, "mkstemp", mkstemp)
+    monkeypatch.setattr(msfnet_caffe.atomic.tempfile, "mkstemp", mkstemp)
     return made
 
 

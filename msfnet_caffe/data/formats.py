@@ -24,6 +24,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from msfnet_caffe.atomic import write_atomically
+
 __all__ = ["DataError", "read_image", "read_kitti_disparity", "read_label_png", "read_list_file", "read_pfm",
            "write_image", "write_kitti_disparity", "write_label_png", "write_list_file", "write_pfm"]
 
@@ -62,15 +64,7 @@ def _read_bytes(path: str | os.PathLike) -> bytes:
 def _atomic_write(path: str | os.PathLike, data: bytes) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as file:
-            file.write(data)
-        os.replace(temporary, path)
-    except BaseException:
-        if os.path.exists(temporary):
-            os.unlink(temporary)
-        raise
+    write_atomically(path, data)
 
 
 # --- PFM ----------------------------------------------------------------------------------------------------
