@@ -52,6 +52,7 @@ from msfnet_caffe.data.formats import (
     write_pfm,
 )
 from msfnet_caffe.metrics import ImageMetrics, MetricAccumulator, interpolate_background
+from msfnet_caffe.progress import StatusLine, duration
 from msfnet_caffe.visualize import (
     FIG4_LABELS,
     disparity_to_color,
@@ -305,12 +306,7 @@ def resolve_device(gpu: str | None) -> torch.device:
 
 # --- progress -------------------------------------------------------------------------------------------------
 
-def _clock(seconds: float) -> str:
-    seconds = int(round(seconds))
-    return f"{seconds // 3600}:{seconds // 60 % 60:02d}:{seconds % 60:02d}"
-
-
-class ProgressBar:
+class ProgressBar(StatusLine):
     """``[ 12/200]   6% |##....| 1.3 pair/s ETA 0:02:25 name`` (pairs done, the last one's name) on ``stream``:
     redrawn in place on a terminal (at most 5 times a second), else one line every ``min_interval`` seconds (2 by
     default); the last pair is always shown."""
@@ -318,49 +314,23 @@ class ProgressBar:
     WIDTH = 24
 
     def __init__(self, total: int, stream: TextIO, *, in_place: bool, min_interval: float | None = None):
+        super().__init__(stream, in_place=in_place, min_interval=min_interval)
         self.total = total
-        self.stream = stream
-        self.in_place = in_place
-        self.min_interval = min_interval if min_interval is not None else (0.2 if in_place else 2.0)
         self._start = time.perf_counter()
-        self._last = float("-inf")
-        self._shown = ""
 
     def text(self, done: int, name: str, now: float) -> str:
         elapsed = now - self._start
         rate = done / elapsed if elapsed > 0 else 0.0
         fraction = done / self.total if self.total else 1.0
         filled = int(self.WIDTH * fraction)
-        eta = _clock((self.total - done) / rate) if rate > 0 else "?"
+        eta = duration((self.total - done) / rate) if rate > 0 else "?"
         digits = len(str(self.total))
         return (f"[{done:{digits}d}/{self.total}] {100 * fraction:3.0f}% |{'#' * filled}{'.' * (self.WIDTH - filled)}| "
                 f"{rate:.3g} pair/s ETA {eta} {name}")
 
     def update(self, done: int, name: str = "") -> None:
-        now = time.perf_counter()
-        if done < self.total and now - self._last < self.min_interval:
-            return
-        self._last = now
-        self._shown = self.text(done, name, now)
-        self.stream.write(("\r\x1b[K" + self._shown) if self.in_place else self._shown + "\n")
-        self.stream.flush()
-
-    def clear(self) -> None:
-        """Erases the in-place line (before other output to the same terminal)."""
-        if self.in_place and self._shown:
-            self.stream.write("\r\x1b[K")
-            self.stream.flush()
-
-    def redraw(self) -> None:
-        if self.in_place and self._shown:
-            self.stream.write(self._shown)
-            self.stream.flush()
-
-    def close(self) -> None:
-        if self.in_place and self._shown:
-            self.stream.write("\n")
-            self.stream.flush()
-        self._shown = ""
+        if self.due(force=done >= self.total):
+            self.show(self.text(done, name, time.perf_counter()))
 
 
 def _progress_bar(total: int, progress: bool | None, stream: TextIO) -> ProgressBar | None:

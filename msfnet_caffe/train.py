@@ -47,6 +47,7 @@ from typing import TextIO
 
 import torch
 
+from msfnet_caffe.progress import StatusLine, duration
 from msfnet_caffe.solver import (
     DataParallelGroup,
     LaunchEnvironment,
@@ -86,27 +87,13 @@ class GlogFormatter(logging.Formatter):
         return text
 
 
-def _duration(seconds: float) -> str:
-    """``H:MM:SS``, with ``Dd `` in front beyond a day."""
-    seconds = int(round(seconds))
-    days, rest = divmod(seconds, 86400)
-    hours, rest = divmod(rest, 3600)
-    minutes, secs = divmod(rest, 60)
-    clock = f"{hours:02d}:{minutes:02d}:{secs:02d}" if days else f"{hours}:{minutes:02d}:{secs:02d}"
-    return f"{days}d {clock}" if days else clock
-
-
-class ProgressLine:
+class ProgressLine(StatusLine):
     """The progress line (see the module docstring): rate over this run, ETA to ``max_iter``."""
 
     def __init__(self, stream: TextIO, max_iter: int, *, in_place: bool, min_interval: float | None = None):
-        self.stream = stream
+        super().__init__(stream, in_place=in_place, min_interval=min_interval)
         self.max_iter = max_iter
-        self.in_place = in_place
-        self.min_interval = min_interval if min_interval is not None else (0.2 if in_place else 2.0)
         self._start: tuple[float, int] | None = None
-        self._shown = ""
-        self._last_draw = float("-inf")
 
     def start(self, iteration: int) -> None:
         self._start = (time.perf_counter(), iteration)
@@ -117,38 +104,14 @@ class ProgressLine:
         done = iteration - first
         rate = done / elapsed if elapsed > 0 else 0.0
         remaining = max(self.max_iter - iteration, 0)
-        eta = _duration(remaining / rate) if rate > 0 else "?"
+        eta = duration(remaining / rate) if rate > 0 else "?"
         percent = 100.0 * iteration / self.max_iter if self.max_iter else 100.0
         return (f"[iter {iteration}/{self.max_iter} {percent:.1f}%] {rate:.3g} iter/s, ETA {eta}, "
                 f"loss {float(loss):.6g}")
 
     def update(self, solver: Solver, *, force: bool = False) -> None:
-        now = time.perf_counter()
-        if not force and now - self._last_draw < self.min_interval:
-            return
-        self._last_draw = now
-        self._shown = self.text(solver.iter, solver.smoothed_loss, now)
-        if self.in_place:
-            self.stream.write("\r\x1b[K" + self._shown)
-        else:
-            self.stream.write(self._shown + "\n")
-        self.stream.flush()
-
-    def clear(self) -> None:
-        """Erases the line drawn in place (before a log line)."""
-        if self.in_place and self._shown:
-            self.stream.write("\r\x1b[K")
-
-    def redraw(self) -> None:
-        if self.in_place and self._shown:
-            self.stream.write(self._shown)
-            self.stream.flush()
-
-    def close(self) -> None:
-        if self.in_place and self._shown:
-            self.stream.write("\n")
-            self.stream.flush()
-        self._shown = ""
+        if self.due(force):
+            self.show(self.text(solver.iter, solver.smoothed_loss, time.perf_counter()))
 
 
 class _ProgressAwareHandler(logging.StreamHandler):

@@ -1,4 +1,4 @@
-"""Shared fixtures of the operator tests."""
+"""Shared fixtures of the tests."""
 from __future__ import annotations
 
 import os
@@ -48,5 +48,15 @@ def generator():
 def threads():
     """Restores torch's thread count after a test that changes it."""
     before = torch.get_num_threads()
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    """Tiny nets on one thread, for a whole module: on a busy 2-core machine OpenMP's second thread only adds
+    contention (calls up to 50x slower). The thread count is restored afterwards."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from test_solver_resume import NET as NOISY_NET  # the same DummyData / Dropout net
 
 from msfnet_caffe.caffemodel import read_caffemodel
 from msfnet_caffe.net_io import copy_from
@@ -41,25 +42,14 @@ from msfnet_caffe.solver import (
     select_device,
 )
 
+pytestmark = pytest.mark.usefixtures("one_thread")
+
 REPO = Path(__file__).resolve().parent.parent
 GOLDEN = REPO / "tests" / "data" / "caffe-reference" / "cases" / "solver_sgd_momentum_itersize2"
 WORLD_SIZE = 2
 TIMEOUT_S = 120  # per launch; the runs take a few seconds
 EPS = float(np.finfo(np.float32).eps)
 
-NOISY_NET = """name: "noisy"
-layer { name: "data" type: "DummyData" top: "data" top: "target"
-        dummy_data_param { shape { dim: 2 dim: 2 dim: 6 dim: 6 } shape { dim: 2 dim: 1 dim: 6 dim: 6 }
-                           data_filler { type: "gaussian" } } }
-layer { name: "conv1" type: "Convolution" bottom: "data" top: "conv1"
-        convolution_param { num_output: 3 kernel_size: 3 pad: 1 weight_filler { type: "gaussian" std: 0.3 } } }
-layer { name: "relu" type: "ReLU" bottom: "conv1" top: "conv1" }
-layer { name: "drop" type: "Dropout" bottom: "conv1" top: "conv1" dropout_param { dropout_ratio: 0.3 }
-        include { phase: TRAIN } }
-layer { name: "conv2" type: "Convolution" bottom: "conv1" top: "conv2"
-        convolution_param { num_output: 1 kernel_size: 1 weight_filler { type: "gaussian" std: 0.3 } } }
-layer { name: "loss" type: "EuclideanLoss" bottom: "conv2" bottom: "target" top: "loss" }
-"""
 
 NOISY_SOLVER = """net: "{net}"
 type: "Adam"
@@ -227,11 +217,6 @@ def rank_results(tmp_path_factory) -> tuple[Path, list[dict]]:
 
 
 # --- the tests -------------------------------------------------------------------------------------------------
-
-
-@pytest.fixture(autouse=True)
-def one_thread(threads):
-    torch.set_num_threads(1)
 
 
 def blob_scales(arrays) -> dict[str, float]:

@@ -10,7 +10,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 from test_infer import write_pair, write_tiny_net
 
 from msfnet_caffe.classical import BMConfig, SGBMConfig, bm_disparity, sgbm_disparity
@@ -22,14 +21,7 @@ from msfnet_caffe.evaluate import KITTI_SPLIT_FILES, make_protocol
 from msfnet_caffe.inference import DisparityPredictor
 from msfnet_caffe.metrics import KittiAccumulator, KittiMetrics, MetricAccumulator
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny nets on one thread: on a busy 2-core machine, OpenMP's second thread makes each call 50x slower."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")

@@ -25,6 +25,8 @@ from msfnet_caffe.net_io import save
 from msfnet_caffe.predict import ProgressBar, read_pair_list, resolve_device
 from msfnet_caffe.visualize import disparity_to_color, error_to_color
 
+pytestmark = pytest.mark.usefixtures("one_thread")
+
 REPO = Path(__file__).resolve().parent.parent
 
 # A small full-resolution stereo net with MSFNet's habits: raw 0..255 BGR inputs scaled by Power, shared towers
@@ -75,15 +77,6 @@ def write_pair(folder: Path, name: str, height: int, width: int, index: int = 0)
     write_image(paths["right"], pair.right)
     write_pfm(paths["gt"], pair.disparity)
     return {**paths, "pair": pair}
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny nets on one thread: on a busy 2-core machine, OpenMP's second thread makes each call 50x slower."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")

@@ -24,16 +24,12 @@ from msfnet_caffe.caffemodel import read_caffemodel, read_solverstate
 from msfnet_caffe.net_io import copy_from
 from msfnet_caffe.solver import LearningRateSchedule, Solver, read_solver_parameter
 
+pytestmark = pytest.mark.usefixtures("one_thread")
+
 SOLVER_CASES = [case for case in all_cases() if case.kind == "solver"]
 EPS = float(np.finfo(np.float32).eps)
 PARAM_ULPS = 32
 LOSS_ULPS = 8
-
-
-@pytest.fixture(autouse=True)
-def one_thread(threads):
-    """Tiny nets: a second thread only adds contention on a busy machine (conftest's ``threads`` restores)."""
-    torch.set_num_threads(1)
 
 
 def _feed(case):

@@ -18,6 +18,8 @@ from msfnet_caffe.solver import (
     select_device,
 )
 
+pytestmark = pytest.mark.usefixtures("one_thread")
+
 NET = """name: "tiny"
 layer { name: "data" type: "DummyData" top: "data"
         dummy_data_param { shape { dim: 2 dim: 1 dim: 4 dim: 4 } data_filler { type: "gaussian" } } }
@@ -27,12 +29,6 @@ layer { name: "drop" type: "Dropout" bottom: "conv" top: "conv" include { stage:
 layer { name: "loss" type: "EuclideanLoss" bottom: "conv" bottom: "data" top: "loss" }
 """
 BASE = 'base_lr: 0.1\nlr_policy: "fixed"\n'
-
-
-@pytest.fixture(autouse=True)
-def one_thread(threads):
-    """Tiny nets: a second thread only adds contention on a busy machine (conftest's ``threads`` restores)."""
-    torch.set_num_threads(1)
 
 
 def spec_of(text: str, name: str = "solver.prototxt", folder=None):

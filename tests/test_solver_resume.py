@@ -15,6 +15,8 @@ import torch
 from msfnet_caffe.caffemodel import read_caffemodel, read_solverstate
 from msfnet_caffe.solver import ResumeStateError, Solver, SolverAction, SolverError, read_solver_parameter
 
+pytestmark = pytest.mark.usefixtures("one_thread")
+
 NET = """name: "noisy"
 layer { name: "data" type: "DummyData" top: "data" top: "target"
         dummy_data_param { shape { dim: 2 dim: 2 dim: 6 dim: 6 } shape { dim: 2 dim: 1 dim: 6 dim: 6 }
@@ -45,12 +47,6 @@ test_interval: 3
 display: 2
 random_seed: 11
 """
-
-
-@pytest.fixture(autouse=True)
-def one_thread(threads):
-    """Tiny nets: a second thread only adds contention on a busy machine (conftest's ``threads`` restores)."""
-    torch.set_num_threads(1)
 
 
 class CountingData:

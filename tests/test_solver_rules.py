@@ -13,6 +13,8 @@ import torch
 from msfnet_caffe.proto import SchemaError
 from msfnet_caffe.solver import Solver
 
+pytestmark = pytest.mark.usefixtures("one_thread")
+
 f32 = np.float32
 
 NET = """
@@ -36,12 +38,6 @@ SETTINGS = {
     "AdaDelta": "momentum: 0.95 delta: 1e-6",
     "Adam": "momentum: 0.9 momentum2: 0.999 delta: 1e-8",
 }
-
-
-@pytest.fixture(autouse=True)
-def one_thread(threads):
-    """Tiny nets: a second thread only adds contention on a busy machine (conftest's ``threads`` restores)."""
-    torch.set_num_threads(1)
 
 
 def _solver(type_name: str, extra: str) -> Solver:

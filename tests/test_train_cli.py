@@ -20,15 +20,11 @@ from msfnet_caffe.proto import parse_file, to_text
 from msfnet_caffe.solver import SolverAction
 from msfnet_caffe.train import ProgressLine, SignalHandler
 
+pytestmark = pytest.mark.usefixtures("one_thread")
+
 REPO = Path(__file__).resolve().parent.parent
 EXAMPLE = REPO / "examples" / "dummy_regression_solver.prototxt"
 GLOG = re.compile(r"^[IWEF]\d{4} \d\d:\d\d:\d\d\.\d{6} +\d+ [\w.]+\.py:\d+\] ")
-
-
-@pytest.fixture(autouse=True)
-def one_thread(threads):
-    """Tiny nets: a second thread only adds contention on a busy machine (conftest's ``threads`` restores)."""
-    torch.set_num_threads(1)
 
 
 def example_solver(path: Path, **changes) -> Path:
