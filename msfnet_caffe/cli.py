@@ -1,5 +1,10 @@
 """The ``msfnet-caffe`` command line (also ``python -m msfnet_caffe``).
 
+Commands: ``demo`` (the main job, :mod:`msfnet_caffe.demo`), ``net`` (below), ``draw`` (:mod:`msfnet_caffe.draw`),
+``time`` (:mod:`msfnet_caffe.timing`), ``plot-log`` (:mod:`msfnet_caffe.training_log`), ``train``
+(:mod:`msfnet_caffe.train`), ``test`` (:mod:`msfnet_caffe.evaluate`) and ``infer`` (:mod:`msfnet_caffe.predict`).
+Each module below keeps the logic; this one only parses arguments and reports errors.
+
 ``msfnet-caffe net --model NET.prototxt [--phase TRAIN|TEST] [--weights W.caffemodel] [-v]`` builds the net
 (Caffe's include / exclude rules select the layers of the phase, TEST by default), loads the weights if given
 (Caffe's ``CopyTrainedLayersFrom``, see :mod:`msfnet_caffe.net_io`) and prints every layer in execution order::
