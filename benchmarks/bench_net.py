@@ -40,18 +40,10 @@ import torch
 from msfnet_caffe import models
 from msfnet_caffe.cli import layer_flops
 from msfnet_caffe.net import Net
+from msfnet_caffe.timing import random_feeds
 
 OPERATORS = ("msfnet_caffe::correlation1d", "msfnet_caffe::correlation1d_backward",
              "msfnet_caffe::disparity_warp", "msfnet_caffe::disparity_warp_backward")
-
-
-def feeds_for(net: Net, seed: int = 0) -> dict[str, torch.Tensor]:
-    generator = torch.Generator().manual_seed(seed)
-    feeds = {}
-    for name, shape in net.fed_blobs.items():
-        scale = 32.0 if name == "disp_gt" else 255.0
-        feeds[name] = torch.rand(shape, generator=generator) * scale
-    return feeds
 
 
 def direct_function(net: Net):
@@ -141,7 +133,7 @@ def peak_memory_child(args) -> None:
     net = Net(models.render("msfnet_train.prototxt", data=None, batch=args.batch, height=args.height,
                              width=args.width),
               "TRAIN", seed=1)
-    feeds = feeds_for(net)
+    feeds = random_feeds(net)
     base = peak_rss_kib()
     net(**feeds)
     net.loss().backward()
@@ -171,7 +163,7 @@ def main() -> None:
     print(f"MSFNet (prototxt/msfnet_*.prototxt) at {args.batch} x 3 x {args.height} x {args.width}, float32, CPU")
     train = Net(models.render("msfnet_train.prototxt", data=None, **sizes), "TRAIN", seed=1)
     deploy = Net(models.render("msfnet_deploy.prototxt", **sizes), "TEST", seed=1)
-    feeds = feeds_for(train)
+    feeds = random_feeds(train)
     deploy_feeds = {k: v for k, v in feeds.items() if k in deploy.fed_blobs}
     flops = sum(layer_flops(deploy, i) for i in range(len(deploy.layers)))
     params = sum(p.numel() for p in {id(p): p for layer in train.layers for p in layer.blobs}.values())

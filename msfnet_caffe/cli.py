@@ -91,15 +91,34 @@ def _require_file(path: str, what: str) -> Path:
     return Path(path)
 
 
-def _cmd_net(args: argparse.Namespace, out) -> None:
+def _add_model_arguments(parser: argparse.ArgumentParser, *, default_phase: str, weights: bool = True) -> None:
+    """``--model``, ``--phase`` and (optionally) ``--weights``, as every command that builds a net takes them."""
+    parser.add_argument("--model", required=True, metavar="NET.prototxt", help="the net definition")
+    parser.add_argument("--phase", type=str.upper, choices=["TRAIN", "TEST"], default=default_phase,
+                        help=f"the phase whose include/exclude rules select the layers (default: {default_phase})")
+    if weights:
+        parser.add_argument("--weights", metavar="W.caffemodel", help="weights to copy in (by layer name, as Caffe)")
+
+
+def _model_files(args: argparse.Namespace) -> tuple[Path, Path | None]:
+    """The ``--model`` and ``--weights`` files, checked to exist."""
+    return _require_file(args.model, "model"), (_require_file(args.weights, "weights") if args.weights else None)
+
+
+def _net_with_weights(model: Path, weights: Path | None, phase: str):
+    """The net in ``phase``, with the weights copied in (Caffe's CopyTrainedLayersFrom) when given; returns the
+    net and the copy summary (None without weights)."""
     from msfnet_caffe.net import Net
     from msfnet_caffe.net_io import copy_from
 
-    model = _require_file(args.model, "model")
-    weights = _require_file(args.weights, "weights") if args.weights else None
-    net = Net(model, args.phase)
-    if weights is not None:
-        summary = copy_from(net, weights)
+    net = Net(model, phase)
+    return net, (copy_from(net, weights) if weights is not None else None)
+
+
+def _cmd_net(args: argparse.Namespace, out) -> None:
+    model, weights = _model_files(args)
+    net, summary = _net_with_weights(model, weights, args.phase)
+    if summary is not None:
         line = f"Weights: {weights}: copied {len(summary.copied)} layer(s)"
         if summary.missing:
             line += f"; not in the file (initialised): {', '.join(summary.missing)}"
@@ -127,19 +146,15 @@ def _add_net_command(commands) -> None:
     net = commands.add_parser("net", help="build a net and print its layers, shapes, parameters and FLOPs",
                               description="Build a net from prototxt and print every layer with its top shapes, "
                                           "parameter count and forward FLOPs, then the totals.")
-    net.add_argument("--model", required=True, metavar="NET.prototxt", help="the net definition")
-    net.add_argument("--phase", type=str.upper, choices=["TRAIN", "TEST"], default="TEST",
-                     help="the phase whose include/exclude rules select the layers (default: TEST)")
-    net.add_argument("--weights", metavar="W.caffemodel", help="weights to copy in (by layer name, as Caffe)")
+    _add_model_arguments(net, default_phase="TEST")
     net.add_argument("-v", "--verbose", action="store_true", help="log the net's setup (INFO) to stderr")
     net.set_defaults(run=_cmd_net)
 
 
 def _cmd_draw(args: argparse.Namespace, out) -> None:
     from msfnet_caffe.draw import draw
-    from msfnet_caffe.net import Net
 
-    net = Net(_require_file(args.model, "model"), args.phase)
+    net, _ = _net_with_weights(_require_file(args.model, "model"), None, args.phase)
     path = draw(net, args.output, rankdir=args.rankdir, shapes=not args.no_shapes)
     print(f"Drawing net '{net.name}' ({net.phase.name}, {len(net.layers)} layers) to {path}", file=out)
 
@@ -151,10 +166,8 @@ def _add_draw_command(commands) -> None:
                                description="Draw a net like Caffe's draw_net.py: layers as nodes, blobs as edges "
                                            "labelled with their shapes. The output's extension picks the format: "
                                            ".dot is written directly, .png/.svg/.pdf need Graphviz's dot.")
-    draw.add_argument("--model", required=True, metavar="NET.prototxt", help="the net definition")
+    _add_model_arguments(draw, default_phase="TEST", weights=False)
     draw.add_argument("output", metavar="OUT.dot|OUT.png|OUT.svg|OUT.pdf", help="the picture to write")
-    draw.add_argument("--phase", type=str.upper, choices=["TRAIN", "TEST"], default="TEST",
-                      help="the phase whose include/exclude rules select the layers (default: TEST)")
     draw.add_argument("--rankdir", type=str.upper, choices=RANKDIRS, default="LR",
                       help="direction of the graph layout, as draw_net.py (default: LR)")
     draw.add_argument("--no-shapes", action="store_true", help="label edges with blob names only")
@@ -201,18 +214,14 @@ def _add_train_command(commands) -> None:
 
 
 def _cmd_time(args: argparse.Namespace, out) -> None:
-    from msfnet_caffe.net import Net
-    from msfnet_caffe.net_io import copy_from
+    import torch
+
     from msfnet_caffe.timing import format_report, time_net
 
-    model = _require_file(args.model, "model")
-    weights = _require_file(args.weights, "weights") if args.weights else None
+    model, weights = _model_files(args)
     if args.iterations < 1:
         raise _Failure(f"--iterations must be at least 1, got {args.iterations}")
-    net = Net(model, args.phase)
-    if weights is not None:
-        copy_from(net, weights)
-    import torch
+    net, _ = _net_with_weights(model, weights, args.phase)
 
     print(f"Net '{net.name}' ({net.phase.name}): {len(net.layers)} layers, {torch.get_num_threads()} threads",
           file=out)
@@ -226,11 +235,8 @@ def _add_time_command(commands) -> None:
                                  description="Benchmark a net as 'caffe time': one warm-up, then per iteration the "
                                              "forward-backward time, then every layer's average forward and "
                                              "backward time and the totals. Input blobs get random values.")
-    timing.add_argument("--model", required=True, metavar="NET.prototxt", help="the net definition")
+    _add_model_arguments(timing, default_phase="TRAIN")  # TRAIN by default, as caffe time
     timing.add_argument("--iterations", type=int, default=50, help="timed iterations (default: 50, as Caffe)")
-    timing.add_argument("--phase", type=str.upper, choices=["TRAIN", "TEST"], default="TRAIN",
-                        help="the phase of the net (default: TRAIN, as caffe time)")
-    timing.add_argument("--weights", metavar="W.caffemodel", help="weights to copy in (by layer name)")
     timing.add_argument("--sort", choices=["time", "net"], default="time",
                         help="order of the per-layer lines: by forward + backward time (default) or net order")
     timing.set_defaults(run=_cmd_time)

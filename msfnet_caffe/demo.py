@@ -18,7 +18,6 @@ Paths are relative to the current directory (run it from the repository root, as
 """
 from __future__ import annotations
 
-import copy
 import sys
 import time
 from pathlib import Path
@@ -50,22 +49,22 @@ def _ensure_data(stream: TextIO) -> None:
 
 
 def _solver_with(iterations: int | None):
+    """The solver file, or (with ``iterations``) its parse tree with max_iter and test_interval set to it and
+    the stepvalues at or past it dropped (the policy becomes "fixed" when none is left)."""
     from msfnet_caffe.proto import parse_file
 
-    message = parse_file(SOLVER)
     if iterations is None:
-        return SOLVER, None
-    message = copy.deepcopy(message)
+        return SOLVER
+    message = parse_file(SOLVER)
     for name in ("max_iter", "test_interval"):
         for entry in message.get_fields(name):
             entry.value = iterations
-    steps = [f for f in message.fields if f.name == "stepvalue"]
+    had_steps = message.has("stepvalue")
     message.fields = [f for f in message.fields if f.name != "stepvalue" or f.value < iterations]
-    if len(steps) and not any(f.name == "stepvalue" for f in message.fields):
-        for f in message.fields:
-            if f.name == "lr_policy":
-                f.value = "fixed"
-    return message, iterations
+    if had_steps and not message.has("stepvalue"):
+        for entry in message.get_fields("lr_policy"):
+            entry.value = "fixed"
+    return message
 
 
 def run_demo(*, iterations: int | None = None, pairs: int = 40, stream: TextIO | None = None,
@@ -87,7 +86,7 @@ def run_demo(*, iterations: int | None = None, pairs: int = 40, stream: TextIO |
             raise FileNotFoundError(f"{path}: not found; run the demo from the repository root")
     _ensure_data(stream)
     Path("snapshots").mkdir(exist_ok=True)
-    solver_source, _ = _solver_with(iterations)
+    solver_source = _solver_with(iterations)
     spec = read_solver_parameter(solver_source)
     max_iter = spec.params.max_iter
 
