@@ -67,6 +67,8 @@ set(MSFNET_CAFFE_OPS_SOURCES
   csrc/cpu_kernels_avx512.cpp
   csrc/disparity_warp.cpp
   csrc/register_ops.cpp
+  csrc/solver_update.cpp
+  csrc/solver_update_kernels.cpp
 )
 
 add_library(msfnet_caffe_ops SHARED ${MSFNET_CAFFE_OPS_SOURCES})
@@ -78,6 +80,12 @@ target_link_libraries(msfnet_caffe_ops PUBLIC ${TORCH_LIBRARIES})
 # repeated per target so that a user-edited CMAKE_CXX_FLAGS_RELEASE cannot
 # lower the kernels' optimisation level.
 target_compile_options(msfnet_caffe_ops PRIVATE -Wall $<$<CONFIG:Release>:-O3>)
+# The fused solver update must round every product on its own, as the Python
+# reference path does: no contraction into FMAs in its kernels. The file also
+# says so itself with a pragma (setup.py's flags cannot differ per file).
+if(CMAKE_CXX_COMPILER_ID MATCHES "GNU|Clang")
+  set_source_files_properties(csrc/solver_update_kernels.cpp PROPERTIES COMPILE_OPTIONS -ffp-contract=off)
+endif()
 # With torch's OpenMP backend at::parallel_for expands to an OpenMP pragma in
 # our own sources: without OpenMP the kernels would run on one thread. The
 # libgomp.so.1 linked here resolves, at run time, to the copy torch loads.
@@ -112,6 +120,7 @@ if(MSFNET_CAFFE_BUILD_TESTS)
     test_correlation1d_layout
     test_disparity_warp
     test_argument_checks
+    test_solver_update
   )
   foreach(_test IN LISTS MSFNET_CAFFE_TESTS)
     add_executable(${_test} csrc/tests/${_test}.cpp)

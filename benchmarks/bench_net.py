@@ -1,15 +1,19 @@
 #!/usr/bin/env python
 """MSFNet on the CPU: forward and forward + backward times, the share of the custom operators, the Net's own
-overhead, the roofline floor, the allocator lever, and peak memory.
+overhead, the roofline floor, the speed levers of issue 14 each against the old path, and peak memory.
 
 Runs, in one process and so under the same conditions (prototxt/msfnet_train.prototxt's layers at
---batch x 3 x --height x --width, default the paper's crop 1 x 3 x 384 x 768):
+--batch x 3 x --height x --width, default the paper's crop 1 x 3 x 384 x 768), after
+msfnet_caffe.allocator.keep_freed_memory() as the command line does (``--malloc default`` leaves glibc's
+defaults):
 
 1. ``Net`` forward (deploy: no losses, under ``torch.no_grad``) and forward + backward (training net: the
    forward, ``net.loss()``, ``backward()``).
-2. The same forward + backward with the same layer modules called directly: a straight-line Python function
-   generated from the net (one line per layer, ``b_conv_1a, = L[5](b_image_left)``), which is what a
-   hand-written sequence of these modules would be. ``Net overhead`` = Net / direct - 1 (goal: under 3 %).
+2. The Net's overhead: the same layer modules called directly, by a straight-line Python function generated from
+   the net (one line per layer, ``b_conv_1a, = L[5](b_image_left)``, the Net's in-place calls included), which is
+   what a hand-written sequence of these modules would be. ``Net overhead`` = Net / direct - 1 (goal: under
+   3 %), for the deploy forward and for the training forward + backward: the median of the per-round ratios of
+   --overhead-rounds interleaved rounds (ABBA order: Net, direct, direct, Net, ...).
 3. One forward + backward under ``torch.profiler``: the self CPU time of the msfnet_caffe operators
    (correlation1d, correlation1d_backward, disparity_warp, disparity_warp_backward) as a share of the wall
    time of the pass (goal: under 5 %).
@@ -18,16 +22,27 @@ Runs, in one process and so under the same conditions (prototxt/msfnet_train.pro
    own ``flops()`` (the ``net`` command's), bytes moved = float32 bottoms read + tops written + parameters read.
    Each layer type's forward time (one deploy pass, a timer around every layer) against its floor, and the
    whole deploy forward's time / the net's floor.
-5. The allocator lever: the deploy forward in fresh subprocesses, with glibc's defaults and after
-   msfnet_caffe.allocator.keep_freed_memory(), alternating (default, tuned, default, tuned, ...) over
-   --malloc-rounds; the ratio of the medians (mallopt is per process, hence the subprocesses).
-6. Peak memory of one forward + backward in a fresh subprocess: the peak resident set size (VmHWM) after
+5. The levers, each measured against the path without it, interleaved in --lever-rounds ABBA rounds (the
+   ratio: the median of the per-round old / new ratios): the ReLU (torch.where, the old layer, against
+   leaky_relu), true in-place activations (Net(in_place=False) against True), torch.no_grad against
+   torch.inference_mode (measured, not adopted), and all adopted ones together against the old path; for the
+   deploy forward and the training forward + backward. The old ReLU is kept here (``old_relu_forward``),
+   installed on the layer instances for the old runs.
+6. Convolution layouts (the oneDNN channels-last lever, measured, not adopted): every distinct convolution and
+   deconvolution of the deploy net, NCHW against channels-last with the conversions in and out, interleaved;
+   the result's largest difference.
+7. Concat: the deploy forward's time in Concat layers, the most that producers writing into one buffer could
+   save (not implemented: torch's convolutions have no ``out=``).
+8. The allocator lever and the whole change: the deploy forward in fresh subprocesses (mallopt is per process):
+   glibc's defaults with the old path (before issue 14), keep_freed_memory() with the old path, and
+   keep_freed_memory() with the new path, alternating over --malloc-rounds; ratios of the medians.
+9. ``--compile``: torch.compile of the deploy forward, once (compile time, then eager against compiled).
+10. Peak memory of one forward + backward in a fresh subprocess: the peak resident set size (VmHWM) after
    the pass, and its excess over the one after building the net (parameters, no activations yet).
 
-Each timing: one warm-up call, then the min and median of --repeats calls (time.perf_counter). Net and direct
-runs alternate (Net, direct, Net, direct, ...: one of each per round, --repeats rounds), so drifting machine load
-affects both alike; the overhead is the median of the per-round ratios. Nothing is asserted; targets print
-met / NOT met.
+Each timing: one warm-up call, then the min and median of --repeats calls (time.perf_counter). Nothing is
+asserted; targets print met / NOT met. The header gives the machine and the load average (the machine may be
+shared: compare the ratios, measured interleaved, rather than absolute times).
 
     python benchmarks/bench_net.py [--repeats N] [--threads T] [--height H --width W] [--batch N] [--json PATH]
     python benchmarks/bench_net.py --quick      # 128 x 256, 2 repeats: a smoke run
@@ -36,6 +51,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import functools
 import gc
 import json
 import os
@@ -44,13 +60,17 @@ import statistics
 import subprocess
 import sys
 import time
+import types
 
 import torch
+import torch.nn.functional as F
 
 from msfnet_caffe import models
 from msfnet_caffe.allocator import keep_freed_memory, large_blocks_are_mapped
 from msfnet_caffe.cli import layer_flops
 from msfnet_caffe.layers.base import count
+from msfnet_caffe.layers.base_conv import BaseConvolutionLayer
+from msfnet_caffe.layers.relu import ReLULayer
 from msfnet_caffe.net import Net
 from msfnet_caffe.timing import describe_machine, measure_copy, random_feeds
 
@@ -58,8 +78,58 @@ OPERATORS = ("msfnet_caffe::correlation1d", "msfnet_caffe::correlation1d_backwar
              "msfnet_caffe::disparity_warp", "msfnet_caffe::disparity_warp_backward")
 
 
-def direct_function(net: Net):
-    """A straight-line function calling the net's layer modules in order, as hand-written code would."""
+# --- the old path (before issue 14), for the lever comparisons ------------------------------------------------
+
+def old_relu_forward(layer, x):
+    """The ReLU layer's forward before issue 14: torch.where(x > 0, x, slope * x), three passes and two
+    allocations forward (mask, product, result), more backward."""
+    return (torch.where(x > 0, x, x * layer.params.negative_slope),)
+
+
+# The deploy forward's autograd mode in the library (inference.py's DisparityPredictor): torch.no_grad, since
+# torch.inference_mode measured no faster (the "no_grad -> inference_mode" lever below).
+LIBRARY_MODE = "no_grad"
+
+
+class Path:
+    """Which levers a run uses: the ReLU's form, in-place activations and the deploy forward's autograd mode.
+    ``Path.new()`` is the library as it is; ``Path.old()`` as it was before issue 14."""
+
+    def __init__(self, relu="leaky_relu", in_place=True, mode=LIBRARY_MODE):
+        self.relu, self.in_place, self.mode = relu, in_place, mode
+
+    @classmethod
+    def new(cls):
+        return cls()
+
+    @classmethod
+    def old(cls):
+        return cls(relu="where", in_place=False, mode="no_grad")
+
+    def but(self, **changes):
+        return Path(**({"relu": self.relu, "in_place": self.in_place, "mode": self.mode} | changes))
+
+    def describe(self) -> str:
+        return f"ReLU {self.relu}, in place {'on' if self.in_place else 'off'}, {self.mode}"
+
+    def install(self, net: Net) -> None:
+        """Puts this path's forms on the net's layer instances (the old ReLU forward as an instance attribute,
+        removed again for the new path)."""
+        net.in_place = self.in_place
+        for layer in net.layers:
+            if isinstance(layer, ReLULayer):
+                if self.relu == "where":
+                    object.__setattr__(layer, "forward", types.MethodType(old_relu_forward, layer))
+                elif "forward" in layer.__dict__:
+                    object.__delattr__(layer, "forward")
+
+    def grad_mode(self):
+        return torch.inference_mode() if self.mode == "inference_mode" else torch.no_grad()
+
+
+def direct_function(net: Net, autograd: bool):
+    """A straight-line function calling the net's layer modules in order, as hand-written code would, with the
+    same in-place calls as the Net makes in this autograd mode (``net.in_place`` at generation)."""
     def var(blob: str) -> str:
         return "b_" + "".join(ch if ch.isalnum() else "_" for ch in blob)
 
@@ -72,7 +142,13 @@ def direct_function(net: Net):
             continue
         tops = ", ".join(var(t) for t in spec.tops)
         call = f"L[{index}]({', '.join(var(b) for b in spec.bottoms)})"
+        modes = net._in_place_modes.get(index)  # the Net's own choice, mirrored
+        in_place = net.in_place and modes is not None and modes[autograd]
+        if in_place:
+            lines.append(f"    L[{index}].overwrite_bottom = True")
         lines.append(f"    {tops + ', = ' if spec.tops else ''}{call}")
+        if in_place:
+            lines.append(f"    L[{index}].overwrite_bottom = False")
     weighted = [f"{weight!r} * {var(name)}.sum()" for name, weight in net.loss_weights.items()]
     lines.append(f"    return {' + '.join(weighted) if weighted else 'None'}")
     namespace: dict = {}
@@ -81,18 +157,50 @@ def direct_function(net: Net):
     return lambda feeds: namespace["run"](layers, feeds)
 
 
+# The clock of every timing: wall time (time.perf_counter), or with --cpu-time this process's CPU time
+# (time.process_time, user + system), which a machine shared with other jobs does not inflate while this process
+# waits for a core; meaningful with --threads 1 (with more, idle threads' spinning counts too).
+CLOCK = time.perf_counter
+
+
 def timed(fn, repeats: int) -> list[float]:
     times = []
     for _ in range(repeats):
         gc.collect()
-        start = time.perf_counter()
+        start = CLOCK()
         fn()
-        times.append(time.perf_counter() - start)
+        times.append(CLOCK() - start)
     return times
+
+
+def rates_on_clock(repeats: int = 5) -> tuple[float, float]:
+    """The float32 matmul rate (FLOP/s, 2048² product) and copy bandwidth (bytes/s, 256 MiB copy_, read + write)
+    as timing.measure_matmul and measure_copy measure them, but on this benchmark's CLOCK, so that a floor read
+    against CPU-time figures uses CPU-time rates."""
+    a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
+    source = torch.randn(64 * 2 ** 20)
+    target = torch.empty_like(source)
+    a @ b
+    target.copy_(source)
+    matmul_s = min(timed(lambda: a @ b, repeats))
+    copy_s = min(timed(lambda: target.copy_(source), repeats))
+    return 2 * 2048 ** 3 / matmul_s, 2 * 4 * source.numel() / copy_s
 
 
 def summary(times: list[float]) -> dict:
     return {"min_s": min(times), "median_s": statistics.median(times), "times_s": times}
+
+
+def interleaved(old, new, rounds: int) -> dict:
+    """``old`` and ``new`` in ABBA rounds (old, new, then new, old, ...), so a drifting machine load and the
+    cost of going second hit both alike; the ratio is the median of the per-round old / new ratios."""
+    old_times, new_times = [], []
+    for round_index in range(rounds):
+        order = ((old, old_times), (new, new_times))
+        for fn, times in order if round_index % 2 == 0 else reversed(order):
+            times += timed(fn, 1)
+    ratios = [o / n for o, n in zip(old_times, new_times)]
+    return {"old_s": old_times, "new_s": new_times, "round_ratios": ratios, "ratio": statistics.median(ratios)}
 
 
 def profile_pass(net: Net, feeds) -> dict:
@@ -109,21 +217,22 @@ def profile_pass(net: Net, feeds) -> dict:
     return {"wall_s": wall, "operators_s": {k: v / 1e6 for k, v in operator_us.items()}}
 
 
-def layer_type_times(net: Net, feeds) -> dict[str, float]:
+def layer_type_times(net: Net, feeds, path: Path) -> dict[str, float]:
     """Forward time per layer type (one pass, each layer timed with perf_counter around its call)."""
     totals: collections.Counter = collections.Counter()
     started: dict[int, float] = {}
 
     def before(module, inputs):
-        started[id(module)] = time.perf_counter()
+        started[id(module)] = CLOCK()
 
     def after(module, inputs, output):
-        totals[module.spec.type] += time.perf_counter() - started[id(module)]
+        totals[module.spec.type] += CLOCK() - started[id(module)]
 
     handles = []
     for layer in net.layers:
         handles += [layer.register_forward_pre_hook(before), layer.register_forward_hook(after)]
-    with torch.no_grad():
+    path.install(net)
+    with path.grad_mode():
         net(**feeds)
     for handle in handles:
         handle.remove()
@@ -150,28 +259,72 @@ def layer_floors(net: Net, matmul_flops_per_s: float, copy_bytes_per_s: float) -
     return floors
 
 
+def _channels_last_call(conv, x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """``conv`` on channels-last copies of ``x`` and ``weight``, the result converted back to NCHW."""
+    last = torch.channels_last
+    return conv(x.contiguous(memory_format=last), weight.contiguous(memory_format=last)).contiguous()
+
+
+def convolution_layouts(net: Net, rounds: int) -> list[dict]:
+    """Each distinct convolution / deconvolution of ``net`` (2-D ones), forward on random data: NCHW as the
+    tensors come against channels-last (input and weight converted, the result converted back), interleaved."""
+    cases: dict[tuple, BaseConvolutionLayer] = {}
+    for layer in net.layers:
+        if isinstance(layer, BaseConvolutionLayer) and layer.num_spatial == 2:
+            shape = net.blob_shapes[layer.spec.bottoms[0]]
+            key = (layer.spec.type, shape, tuple(layer.weight.shape), layer.stride, layer.pad, layer.dilation,
+                   layer.group)
+            cases.setdefault(key, layer)
+    results = []
+    generator = torch.Generator().manual_seed(0)
+    for (kind, shape, weight_shape, stride, pad, dilation, group), layer in cases.items():
+        x = torch.rand(shape, generator=generator)
+        weight = layer.weight.detach()
+        bias = layer.bias.detach() if layer.bias is not None else None
+        if kind == "Deconvolution":
+            conv = functools.partial(F.conv_transpose2d, bias=bias, stride=stride, padding=pad, groups=group,
+                                     dilation=dilation)
+        else:
+            conv = functools.partial(F.conv2d, bias=bias, stride=stride, padding=pad, dilation=dilation,
+                                     groups=group)
+        nchw = functools.partial(conv, x, weight)
+        channels_last = functools.partial(_channels_last_call, conv, x, weight)
+
+        with torch.inference_mode():
+            reference, other = nchw(), channels_last()
+            difference = float((reference - other).abs().max() / reference.abs().max().clamp_min(1e-30))
+            measured = interleaved(nchw, channels_last, rounds)
+        results.append({"type": kind, "bottom": list(shape), "weight": list(weight_shape), "stride": list(stride),
+                        "group": group, "nchw_s": statistics.median(measured["old_s"]),
+                        "channels_last_s": statistics.median(measured["new_s"]), "speedup": measured["ratio"],
+                        "relative_difference": difference})
+    return results
+
+
 def forward_child(args) -> None:
     """Run in a subprocess: the deploy forward's times (one warm-up, --repeats timed), with glibc's malloc
-    defaults or after keep_freed_memory() (--malloc tuned); prints them as JSON."""
+    defaults or after keep_freed_memory() (--malloc tuned), on the old or new path (--path); prints JSON."""
     tuning = keep_freed_memory() if args.malloc == "tuned" else None
     deploy = Net(models.render("msfnet_deploy.prototxt", batch=args.batch, height=args.height, width=args.width),
                  "TEST", seed=1)
     feeds = random_feeds(deploy)
+    path = Path.old() if args.path == "old" else Path.new()
+    path.install(deploy)
 
     def forward():
-        with torch.no_grad():
+        with path.grad_mode():
             deploy(**feeds)
 
     forward()
     times = timed(forward, args.repeats)
-    print(json.dumps({"malloc": args.malloc, "times_s": times, "mapped": large_blocks_are_mapped(),
+    print(json.dumps({"malloc": args.malloc, "path": args.path, "times_s": times, "mapped": large_blocks_are_mapped(),
                       "tuning": tuning.describe() if tuning else "glibc defaults"}))
 
 
 def child_command(args, *extra: str) -> list[str]:
     return ([sys.executable, __file__, *extra, "--batch", str(args.batch), "--height", str(args.height), "--width",
              str(args.width), "--repeats", str(args.repeats)] +
-            (["--threads", str(args.threads)] if args.threads else []))
+            (["--threads", str(args.threads)] if args.threads else []) + (["--cpu-time"] if args.cpu_time else []))
 
 
 def child_env() -> dict:
@@ -192,9 +345,11 @@ def peak_rss_kib() -> int:
 
 def peak_memory_child(args) -> None:
     """Run in a subprocess: prints the peak RSS (KiB) after setup and after one forward + backward."""
+    keep_freed_memory()
     net = Net(models.render("msfnet_train.prototxt", data=None, batch=args.batch, height=args.height,
                              width=args.width),
               "TRAIN", seed=1)
+    (Path.old() if args.path == "old" else Path.new()).install(net)
     feeds = random_feeds(net)
     base = peak_rss_kib()
     net(**feeds)
@@ -203,30 +358,58 @@ def peak_memory_child(args) -> None:
     print(json.dumps({"setup_kib": base, "peak_kib": peak}))
 
 
+def load_average() -> str:
+    return " ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+def print_lever(label: str, measured: dict) -> None:
+    old_ms, new_ms = statistics.median(measured["old_s"]) * 1e3, statistics.median(measured["new_s"]) * 1e3
+    print(f"    {label:52s} {old_ms:9.1f} {new_ms:9.1f}"
+          f"   {measured['ratio']:5.2f}x  ({', '.join(f'{r:.2f}' for r in measured['round_ratios'])})")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--repeats", type=int, default=None, help="timed runs per measurement (default 5; 2 with "
-                        "--quick); also the Net / direct rounds")
+                        "--quick)")
     parser.add_argument("--quick", action="store_true", help="a smoke run: 128 x 256 unless --height / --width "
-                        "are given, 2 repeats, 1 allocator round")
+                        "are given, 2 repeats, 1 allocator round, 2 rounds per lever, 4 overhead rounds")
+    parser.add_argument("--lever-rounds", type=int, default=None, help="ABBA rounds per lever (default 6; 2 with "
+                        "--quick)")
+    parser.add_argument("--overhead-rounds", type=int, default=None, help="ABBA rounds of Net / direct (default 8; "
+                        "4 with --quick)")
     parser.add_argument("--malloc-rounds", type=int, default=None,
-                        help="allocator comparison: (default, tuned) subprocess pairs (default 2; 1 with --quick; "
+                        help="allocator comparison: rounds of the three subprocesses (default 2; 1 with --quick; "
                              "0 skips it)")
+    parser.add_argument("--no-layouts", action="store_true", help="skip the convolution layout table")
+    parser.add_argument("--compile", action="store_true", help="also measure torch.compile of the deploy forward")
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--cpu-time", action="store_true", help="time with this process's CPU time instead of the "
+                        "wall clock (for a shared machine; use with --threads 1)")
+    parser.add_argument("--no-training-levers", action="store_true", help="measure the levers on the deploy forward "
+                        "only")
     parser.add_argument("--batch", type=int, default=1)
     parser.add_argument("--height", type=int, default=None, help="default 384 (128 with --quick)")
     parser.add_argument("--width", type=int, default=None, help="default 768 (256 with --quick)")
     parser.add_argument("--json", default=None, help="also write every figure to this file")
     parser.add_argument("--memory-child", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--forward-child", action="store_true", help=argparse.SUPPRESS)
-    parser.add_argument("--malloc", choices=["default", "tuned"], default="default", help=argparse.SUPPRESS)
+    parser.add_argument("--path", choices=["old", "new"], default="new", help=argparse.SUPPRESS)
+    parser.add_argument("--malloc", choices=["default", "tuned"], default="tuned",
+                        help="this process's malloc: tuned (keep_freed_memory(), as the command line) or glibc's "
+                             "default")
     args = parser.parse_args()
     args.repeats = max(1, args.repeats if args.repeats is not None else (2 if args.quick else 5))
     args.height = args.height or (128 if args.quick else 384)
     args.width = args.width or (256 if args.quick else 768)
     malloc_rounds = args.malloc_rounds if args.malloc_rounds is not None else (1 if args.quick else 2)
+    lever_rounds = max(1, args.lever_rounds or (2 if args.quick else 6))
+    overhead_rounds = max(1, args.overhead_rounds or (4 if args.quick else 8))
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.cpu_time:
+        global CLOCK
+        CLOCK = time.process_time
     if args.memory_child:
         peak_memory_child(args)
         return
@@ -234,16 +417,17 @@ def main() -> None:
         forward_child(args)
         return
 
-    sizes = dict(batch=args.batch, height=args.height, width=args.width)
+    tuning = keep_freed_memory() if args.malloc == "tuned" else None
+    sizes = {"batch": args.batch, "height": args.height, "width": args.width}
     machine = describe_machine()
     copy = measure_copy()
     print(f"torch {torch.__version__}; {machine.describe()}; copy bandwidth {copy.gbytes_per_s:.1f} GB/s "
           f"({copy.mbytes} MiB copy_, best of {len(copy.times_s)})")
     mapped = large_blocks_are_mapped()
-    print("This process's malloc: " + {True: "glibc defaults (large blocks mmapped)",
-                                       False: "large blocks from the heap (tuned, e.g. MALLOC_* in the environment)",
-                                       None: "not glibc / unknown"}[mapped])
-    print(f"MSFNet (prototxt/msfnet_*.prototxt) at {args.batch} x 3 x {args.height} x {args.width}, float32, CPU")
+    print("This process's malloc: " + (tuning.describe() if tuning else "glibc defaults") + "; large blocks " +
+          {True: "mmapped", False: "from the heap", None: "unknown"}[mapped])
+    print(f"MSFNet (prototxt/msfnet_*.prototxt) at {args.batch} x 3 x {args.height} x {args.width}, float32, CPU; "
+          f"times are {'CPU seconds of this process (--cpu-time)' if args.cpu_time else 'wall-clock'}")
     train = Net(models.render("msfnet_train.prototxt", data=None, **sizes), "TRAIN", seed=1)
     deploy = Net(models.render("msfnet_deploy.prototxt", **sizes), "TEST", seed=1)
     feeds = random_feeds(train)
@@ -251,59 +435,74 @@ def main() -> None:
     flops = sum(layer_flops(deploy, i) for i in range(len(deploy.layers)))
     params = sum(p.numel() for p in {id(p): p for layer in train.layers for p in layer.blobs}.values())
     print(f"{len(train.layers)} layers (training net), {params / 1e6:.2f} M parameters, "
-          f"{flops / 1e9:.1f} GFLOP per forward (deploy)")
+          f"{flops / 1e9:.1f} GFLOP per forward (deploy); in-place layers (deploy / training with autograd): "
+          f"{sum(m[0] for m in deploy._in_place_modes.values())} / "
+          f"{sum(m[1] for m in train._in_place_modes.values())}")
     results: dict = {"sizes": sizes, "threads": torch.get_num_threads(), "gflop_forward": flops / 1e9,
                      "machine": machine.as_dict(), "copy_gbytes_per_s": copy.gbytes_per_s,
-                     "copy_times_s": list(copy.times_s), "parent_large_blocks_mapped": mapped}
+                     "copy_times_s": list(copy.times_s), "parent_large_blocks_mapped": mapped,
+                     "malloc": tuning.describe() if tuning else "glibc defaults"}
+    new = Path.new()
 
-    def net_forward():
-        with torch.no_grad():
-            deploy(**deploy_feeds)
+    def deploy_forward(path: Path):
+        def run():
+            path.install(deploy)
+            with path.grad_mode():
+                deploy(**deploy_feeds)
+            deploy.blobs, deploy.blob_history = {}, {}  # as train_step's
+        return run
 
-    def net_step():
-        train.zero_grad(set_to_none=True)
-        train(**feeds)
-        train.loss().backward()
-
-    direct = direct_function(train)
-
-    def direct_step():
-        train.zero_grad(set_to_none=True)
-        direct(feeds).backward()
+    def train_step(path: Path):
+        def run():
+            path.install(train)
+            train.zero_grad(set_to_none=True)
+            train(**feeds)
+            train.loss().backward()
+            # The Net keeps the last pass's blobs (for inspection, as Caffe's); release them (in the run's time),
+            # so that the next run, of whichever kind, starts with the same memory held.
+            train.blobs, train.blob_history = {}, {}
+        return run
 
     # Forward timings first: the first passes after a training step run slower (the allocator's state after
     # the backward's frees), which would otherwise land in the forward figure.
-    net_forward()
-    forward_times = timed(net_forward, args.repeats)
-    net_step()
-    direct_step()
-    net_times, direct_times = [], []
-    for _ in range(args.repeats):  # rounds of Net, direct (ABAB...), so slow drifts of the machine load hit both
-        net_times += timed(net_step, 1)
-        # The Net keeps the last pass's blobs (for inspection, as Caffe's); release them, untimed, so the direct
-        # run does not start with 3 GB more held than the Net's own runs do.
-        train.blobs, train.blob_history = {}, {}
-        direct_times += timed(direct_step, 1)
-    round_ratios = [n / d for n, d in zip(net_times, direct_times)]
+    deploy_forward(new)()
+    forward_times = timed(deploy_forward(new), args.repeats)
+    train_step(new)()
+    step_times = timed(train_step(new), args.repeats)
     results["net_forward"] = summary(forward_times)
-    results["net_forward_backward"] = summary(net_times)
-    results["direct_forward_backward"] = summary(direct_times)
-    fwd, step, hand = min(forward_times), min(net_times), min(direct_times)
-    print(f"{'Net forward (deploy, no_grad)':44s} min {fwd * 1e3:9.1f} ms  median "
+    results["net_forward_backward"] = summary(step_times)
+    fwd = min(forward_times)
+    print(f"{'Net forward (deploy, ' + new.mode + ')':44s} min {fwd * 1e3:9.1f} ms  median "
           f"{statistics.median(forward_times) * 1e3:9.1f} ms  {flops / fwd / 1e9:6.1f} GFLOP/s")
-    print(f"{'Net forward + backward (training net)':44s} min {step * 1e3:9.1f} ms  median "
-          f"{statistics.median(net_times) * 1e3:9.1f} ms")
-    print(f"{'direct layer calls, forward + backward':44s} min {hand * 1e3:9.1f} ms  median "
-          f"{statistics.median(direct_times) * 1e3:9.1f} ms")
-    overhead = step / hand - 1
-    median_overhead = statistics.median(net_times) / statistics.median(direct_times) - 1
-    round_overhead = statistics.median(round_ratios) - 1
-    results["net_overhead"] = {"min": overhead, "median": median_overhead, "median_of_round_ratios": round_overhead,
-                               "round_ratios": round_ratios}
-    print(f"Net overhead: {round_overhead * 100:+.2f} % (median of {len(round_ratios)} per-round Net / direct "
-          f"ratios, rounds Net, direct, Net, direct, ...; per round: "
-          f"{', '.join(f'{(r - 1) * 100:+.1f}' for r in round_ratios)} %); {overhead * 100:+.2f} % (mins), "
-          f"{median_overhead * 100:+.2f} % (medians); goal < 3 %: {'met' if round_overhead < 0.03 else 'NOT met'}")
+    print(f"{'Net forward + backward (training net)':44s} min {min(step_times) * 1e3:9.1f} ms  median "
+          f"{statistics.median(step_times) * 1e3:9.1f} ms")
+
+    # The Net's overhead: the Net against the same layer calls without it, ABBA rounds, median of the ratios.
+    new.install(deploy)
+    new.install(train)
+    direct_deploy = direct_function(deploy, autograd=False)
+    direct_train = direct_function(train, autograd=True)
+
+    def direct_forward():
+        with new.grad_mode():
+            direct_deploy(deploy_feeds)
+
+    def direct_step():
+        train.zero_grad(set_to_none=True)
+        direct_train(feeds).backward()
+
+    direct_forward()
+    direct_step()
+    overheads = {}
+    for label, net_run, direct_run in (("deploy forward", deploy_forward(new), direct_forward),
+                                       ("training forward + backward", train_step(new), direct_step)):
+        measured = interleaved(net_run, direct_run, overhead_rounds)
+        overheads[label] = measured
+        overhead = measured["ratio"] - 1
+        print(f"Net overhead, {label}: {overhead * 100:+.2f} % (median of {overhead_rounds} per-round Net / direct "
+              f"ratios, ABBA rounds; per round: {', '.join(f'{(r - 1) * 100:+.1f}' for r in measured['round_ratios'])}"
+              f" %; load {load_average()}); goal < 3 %: {'met' if overhead < 0.03 else 'NOT met'}")
+    results["net_overhead"] = overheads
 
     profiled = profile_pass(train, feeds)
     share = sum(profiled["operators_s"].values()) / profiled["wall_s"]
@@ -315,9 +514,44 @@ def main() -> None:
     print(f"Correlation1D + warp share of forward + backward: {share * 100:.2f} %; goal < 5 %: "
           f"{'met' if share < 0.05 else 'NOT met'}")
 
-    by_type = layer_type_times(deploy, deploy_feeds)
+    # The levers, one by one, each against the path without it (in the order they were added), then together.
+    old = Path.old()
+    steps = [("ReLU: torch.where -> leaky_relu", old, old.but(relu="leaky_relu")),
+             ("in-place activations: off -> on", old.but(relu="leaky_relu"), old.but(relu="leaky_relu", in_place=True)),
+             ("no_grad -> inference_mode (deploy only)", new.but(mode="no_grad"), new.but(mode="inference_mode")),
+             ("all levers: old path -> new path", old, new)]
+    levers: dict = {"deploy_forward": {}, "training_forward_backward": {}}
+    print(f"New path: {new.describe()}; old path: {old.describe()}")
+    print(f"Levers ({lever_rounds} ABBA rounds each, this process's malloc; median ms old, new; speedup = median of "
+          f"the per-round old / new ratios, per round in brackets):")
+    print(f"  deploy forward (load {load_average()})")
+    for label, before, after in steps:
+        measured = interleaved(deploy_forward(before), deploy_forward(after), lever_rounds)
+        levers["deploy_forward"][label] = measured
+        print_lever(label, measured)
+    if not args.no_training_levers:
+        print(f"  training forward + backward (load {load_average()})")
+    for label, before, after in [] if args.no_training_levers else steps:
+        if "inference_mode" in label:
+            continue
+        measured = interleaved(train_step(before), train_step(after), lever_rounds)
+        levers["training_forward_backward"][label] = measured
+        print_lever(label, measured)
+    results["levers"] = levers
+    # The new path's best deploy forward of the whole run (the first timings above and every lever run on it): the
+    # first passes after building run slower while the heap grows to its working size.
+    new_path_runs = [t for label, before, after in steps if vars(after) == vars(new)
+                     for t in levers["deploy_forward"][label]["new_s"]]
+    fwd = min([fwd] + new_path_runs)
+
+    by_type = layer_type_times(deploy, deploy_feeds, new)
     results["forward_by_type_s"] = by_type
-    floors = layer_floors(deploy, machine.matmul.gflops * 1e9, copy.gbytes_per_s * 1e9)
+    matmul_rate, copy_rate = machine.matmul.gflops * 1e9, copy.gbytes_per_s * 1e9
+    if args.cpu_time:
+        matmul_rate, copy_rate = rates_on_clock()
+        print(f"On CPU time: float32 matmul {matmul_rate / 1e9:.0f} GFLOP/s, copy bandwidth {copy_rate / 1e9:.1f} GB/s "
+              f"(the floor's rates below)")
+    floors = layer_floors(deploy, matmul_rate, copy_rate)
     floor_by_type: collections.Counter = collections.Counter()
     bound_by_type: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
     for layer in floors:
@@ -326,8 +560,9 @@ def main() -> None:
     net_floor = sum(floor_by_type.values())
     results["floor"] = {"net_s": net_floor, "by_type_s": dict(floor_by_type), "layers": floors,
                         "forward_over_floor": fwd / net_floor if net_floor else None}
-    print(f"Floor (roofline per layer: max(FLOPs / {machine.matmul.gflops:.0f} GFLOP/s, bytes / "
-          f"{copy.gbytes_per_s:.1f} GB/s), float32 bottoms + tops + parameters), deploy forward, one timed pass:")
+    print(f"Floor (roofline per layer: max(FLOPs / {matmul_rate / 1e9:.0f} GFLOP/s, bytes / "
+          f"{copy_rate / 1e9:.1f} GB/s), float32 bottoms + tops + parameters), deploy forward (new path), one "
+          f"timed pass:")
     print(f"    {'layer type':20s} {'layers':>6s} {'bound (c/m)':>11s} {'measured ms':>12s} {'floor ms':>10s} "
           f"{'x floor':>8s}")
     for name in sorted(floor_by_type, key=lambda t: -by_type.get(t, 0.0)):
@@ -339,41 +574,109 @@ def main() -> None:
               f"{measured * 1e3:12.1f} {floor * 1e3:10.2f} {measured / floor if floor else float('nan'):8.1f}")
     layers_sum = sum(by_type.values())
     results["floor"]["timed_pass_layers_s"] = layers_sum
-    print(f"Whole deploy forward: {fwd * 1e3:.1f} ms (min) against a floor of {net_floor * 1e3:.1f} ms: "
+    print(f"Whole deploy forward (new path, best of the run): {fwd * 1e3:.1f} ms against a floor of "
+          f"{net_floor * 1e3:.1f} ms: "
           f"{fwd / net_floor:.1f}x the floor (the timed pass's layers: {layers_sum * 1e3:.1f} ms, "
-          f"{layers_sum / net_floor:.1f}x)")
+          f"{layers_sum / net_floor:.1f}x); goal <= 2x: {'met' if fwd / net_floor <= 2 else 'NOT met'}")
+    concat = by_type.get("Concat", 0.0)
+    results["concat_bound"] = {"concat_s": concat, "share": concat / layers_sum if layers_sum else None}
+    print(f"Concat without copies, at most: the Concat layers' {concat * 1e3:.1f} ms, "
+          f"{concat / layers_sum * 100:.1f} % "
+          f"of the pass (their producers, convolutions and in-place ReLUs, would write into the joined buffer; "
+          f"torch's convolutions have no out=; not implemented)")
+
+    if not args.no_layouts:
+        layouts = convolution_layouts(deploy, lever_rounds)
+        results["convolution_layouts"] = layouts
+        print(f"Convolution layouts: NCHW against channels-last (conversions in and out included), forward, "
+              f"{lever_rounds} ABBA rounds each, median ms (load {load_average()}):")
+        print(f"    {'type':14s} {'bottom':>18s} {'weight':>18s} {'s':>2s} {'g':>3s} {'NCHW':>8s} {'chan-last':>9s} "
+              f"{'speedup':>8s} {'rel diff':>9s}")
+        for case in sorted(layouts, key=lambda c: -c["nchw_s"]):
+            print(f"    {case['type']:14s} {'x'.join(map(str, case['bottom'])):>18s} "
+                  f"{'x'.join(map(str, case['weight'])):>18s} {case['stride'][0]:2d} {case['group']:3d} "
+                  f"{case['nchw_s'] * 1e3:8.2f} {case['channels_last_s'] * 1e3:9.2f} {case['speedup']:7.2f}x "
+                  f"{case['relative_difference']:9.1e}")
+        for kind in ("Convolution", "Deconvolution"):
+            chosen = [c for c in layouts if c["type"] == kind]
+            total_nchw = sum(c["nchw_s"] for c in chosen)
+            total_cl = sum(c["channels_last_s"] for c in chosen)
+            wins = sum(c["speedup"] > 1 for c in chosen)
+            print(f"    {kind}: distinct shapes {len(chosen)}, channels-last faster on {wins}; sum NCHW "
+                  f"{total_nchw * 1e3:.1f} ms, channels-last {total_cl * 1e3:.1f} ms "
+                  f"({total_nchw / total_cl if total_cl else float('nan'):.2f}x)")
+
+    if args.compile:
+        run_compile_lever(deploy, deploy_feeds, new, lever_rounds, results)
 
     if malloc_rounds > 0:
-        runs: dict[str, list[float]] = {"default": [], "tuned": []}
-        pairs = []
-        for _ in range(malloc_rounds):  # default, tuned, default, tuned, ...
-            medians = {}
-            for mode in ("default", "tuned"):
-                done = subprocess.run(child_command(args, "--forward-child", "--malloc", mode), capture_output=True,
-                                      text=True, check=True, env=child_env())
-                child = json.loads(done.stdout.strip().splitlines()[-1])
-                runs[mode] += child["times_s"]
-                medians[mode] = statistics.median(child["times_s"])
-            pairs.append(medians["default"] / medians["tuned"])
-        speedup = statistics.median(runs["default"]) / statistics.median(runs["tuned"])
-        results["malloc"] = {"default_s": runs["default"], "tuned_s": runs["tuned"], "speedup_of_medians": speedup,
-                             "per_round_speedups": pairs}
-        print(f"Deploy forward, glibc malloc defaults: min {min(runs['default']) * 1e3:.1f} ms, median "
-              f"{statistics.median(runs['default']) * 1e3:.1f} ms; after keep_freed_memory(): min "
-              f"{min(runs['tuned']) * 1e3:.1f} ms, median {statistics.median(runs['tuned']) * 1e3:.1f} ms "
-              f"({malloc_rounds} alternating subprocess pairs x {args.repeats} forwards)")
-        print(f"Allocator lever: {speedup:.2f}x faster with keep_freed_memory() (median / median; per round: "
-              f"{', '.join(f'{p:.2f}x' for p in pairs)})")
+        configurations = (("default", "old"), ("tuned", "old"), ("tuned", "new"))
+        runs: dict[tuple[str, str], list[float]] = {c: [] for c in configurations}
+        for _ in range(malloc_rounds):
+            for malloc, path in configurations:
+                done = subprocess.run(child_command(args, "--forward-child", "--malloc", malloc, "--path", path),
+                                      capture_output=True, text=True, check=True, env=child_env())
+                runs[(malloc, path)] += json.loads(done.stdout.strip().splitlines()[-1])["times_s"]
+        medians = {c: statistics.median(t) for c, t in runs.items()}
+        results["subprocesses"] = {f"{m}/{p}": t for (m, p), t in runs.items()}
+        print(f"Deploy forward in fresh subprocesses ({malloc_rounds} rounds of the three, {args.repeats} forwards "
+              f"each; load {load_average()}):")
+        for (malloc, path), times in runs.items():
+            print(f"    malloc {malloc:7s} path {path}: min {min(times) * 1e3:9.1f} ms, median "
+                  f"{medians[(malloc, path)] * 1e3:9.1f} ms")
+        allocator = medians[("default", "old")] / medians[("tuned", "old")]
+        layer_levers = medians[("tuned", "old")] / medians[("tuned", "new")]
+        overall = medians[("default", "old")] / medians[("tuned", "new")]
+        best_new = min(runs[("tuned", "new")])
+        results["subprocess_ratios"] = {"allocator": allocator, "layer_levers": layer_levers, "overall": overall,
+                                        "new_over_floor": best_new / net_floor}
+        print(f"Allocator lever (old path): {allocator:.2f}x; the layer levers (tuned malloc): {layer_levers:.2f}x; "
+              f"the whole change, before issue 14 -> now: {overall:.2f}x (median / median); goal >= 2.3x: "
+              f"{'met' if overall >= 2.3 else 'NOT met'}; now {best_new * 1e3:.1f} ms (min) = "
+              f"{best_new / net_floor:.2f}x the floor")
 
-    child = subprocess.run(child_command(args, "--memory-child"), capture_output=True, text=True, check=True)
-    memory = json.loads(child.stdout.strip().splitlines()[-1])
+    memory = {}
+    for path in ("old", "new"):
+        child = subprocess.run(child_command(args, "--memory-child", "--path", path), capture_output=True, text=True,
+                               check=True)
+        memory[path] = json.loads(child.stdout.strip().splitlines()[-1])
     results["memory_kib"] = memory
-    print(f"Peak memory of forward + backward (fresh process, VmHWM): {memory['peak_kib'] / 2**20:.2f} GiB "
-          f"total, {(memory['peak_kib'] - memory['setup_kib']) / 2**20:.2f} GiB above the built net "
-          f"({memory['setup_kib'] / 2**20:.2f} GiB)")
+    print("Peak memory of forward + backward (fresh process, keep_freed_memory(), VmHWM): " + "; ".join(
+        f"{path} path {m['peak_kib'] / 2**20:.2f} GiB total, {(m['peak_kib'] - m['setup_kib']) / 2**20:.2f} GiB "
+        f"above the built net ({m['setup_kib'] / 2**20:.2f} GiB)" for path, m in memory.items()))
     if args.json:
         with open(args.json, "w") as handle:
             json.dump(results, handle, indent=1)
+
+
+def run_compile_lever(deploy: Net, feeds, path: Path, rounds: int, results: dict) -> None:
+    """torch.compile (inductor) of the deploy forward: the first call's time (the compilation), then eager
+    against compiled, interleaved; a failure is reported, not raised."""
+    path.install(deploy)
+    compiled = torch.compile(deploy)
+
+    def eager():
+        with path.grad_mode():
+            deploy(**feeds)
+
+    def compiled_forward():
+        with path.grad_mode():
+            compiled(**feeds)
+
+    start = time.perf_counter()
+    try:
+        compiled_forward()
+    except Exception as error:  # noqa: BLE001 - a report line, the benchmark goes on
+        results["compile"] = {"error": f"{type(error).__name__}: {error}"[:500]}
+        print(f"torch.compile: failed after {time.perf_counter() - start:.1f} s: {results['compile']['error']}")
+        return
+    compile_s = time.perf_counter() - start
+    measured = interleaved(eager, compiled_forward, rounds)
+    results["compile"] = {"first_call_s": compile_s} | measured
+    print(f"torch.compile (inductor) of the deploy forward: first call {compile_s:.1f} s; eager / compiled "
+          f"{measured['ratio']:.2f}x (median ms {statistics.median(measured['old_s']) * 1e3:.1f} / "
+          f"{statistics.median(measured['new_s']) * 1e3:.1f}; per round "
+          f"{', '.join(f'{r:.2f}' for r in measured['round_ratios'])})")
 
 
 if __name__ == "__main__":

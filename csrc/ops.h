@@ -45,4 +45,21 @@ std::tuple<at::Tensor, at::Tensor> disparity_warp_backward_cpu(
     const at::Tensor& grad_output, const at::Tensor& feature,
     const at::Tensor& disparity);
 
+// Caffe's ApplyUpdate for a list of learnable parameters, fused into one
+// pass over each and bit for bit the Python reference path's arithmetic
+// (msfnet_caffe/solver): per parameter i, diff *= diff_scale (when it is not
+// 1); diff += local_decays[i] * w (L2) or local_decays[i] * sign(w) (L1),
+// skipped when that is 0; the rule's (SGD, Nesterov, AdaGrad, RMSProp,
+// AdaDelta, Adam) history update; diff = the update value; w -= update.
+// local_rates[i] is the factor of the update's last product (Adam: rate *
+// lr_mult * bias correction, rounded to float32). weights[i], diffs[i],
+// histories[i] and histories2[i] (AdaDelta and Adam; histories2 is empty for
+// the others): contiguous float32 CPU tensors of one shape, no two tensors of
+// the call sharing memory; all are updated in place.
+void solver_update_cpu(at::TensorList weights, at::TensorList diffs, at::TensorList histories,
+                       at::TensorList histories2, const std::string& rule,
+                       const std::string& regularization, double diff_scale,
+                       at::ArrayRef<double> local_decays, at::ArrayRef<double> local_rates,
+                       double momentum, double momentum2, double rms_decay, double delta);
+
 }  // namespace msfnet_caffe

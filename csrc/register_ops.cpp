@@ -19,6 +19,11 @@ TORCH_LIBRARY(msfnet_caffe, m) {
   m.def(
       "disparity_warp_backward(Tensor grad_output, Tensor feature, Tensor disparity) "
       "-> (Tensor, Tensor)");
+  m.def(
+      "solver_update_(Tensor(a!)[] weights, Tensor(b!)[] diffs, Tensor(c!)[] histories, "
+      "Tensor(d!)[] histories2, str rule, str regularization, float diff_scale, "
+      "float[] local_decays, float[] local_rates, float momentum, float momentum2, "
+      "float rms_decay, float delta) -> ()");
   m.def("cpu_isa() -> str", &msfnet_caffe::cpu_isa);
 }
 
@@ -27,4 +32,5 @@ TORCH_LIBRARY_IMPL(msfnet_caffe, CPU, m) {
   m.impl("correlation1d_backward", &msfnet_caffe::correlation1d_backward_cpu);
   m.impl("disparity_warp", &msfnet_caffe::disparity_warp_cpu);
   m.impl("disparity_warp_backward", &msfnet_caffe::disparity_warp_backward_cpu);
+  m.impl("solver_update_", &msfnet_caffe::solver_update_cpu);
 }

@@ -517,7 +517,8 @@ def _encode_layer(layer: CaffeLayer, index: int, *, write_diff: bool,
                   double: bool) -> bytes:
     what = f"layer #{index} {getattr(layer, 'name', '?')!r}"
     message = MessageWriter()
-    message.add_string(1, layer.name, what + " name")
+    if layer.name:  # an empty name is left out, as Caffe writes a layer whose name was never set
+        message.add_string(1, layer.name, what + " name")
     if layer.type:
         message.add_string(2, layer.type, what + " type")
     for bottom in layer.bottoms:
@@ -600,7 +601,7 @@ def write_caffemodel(path, layers, name: str | None = None, *,
     name (omitted when ``None`` and not taken from a model).
 
     Output: a ``NetParameter`` with one ``layer`` (field 100) per layer,
-    holding name, type (when non-empty), bottoms, tops, blobs (``shape`` +
+    holding name and type (each when non-empty), bottoms, tops, blobs (``shape`` +
     packed ``data``), phase (when set) and any opaque fields, in field-number
     order like C++ protobuf. Values are written as float32 (float64 input is
     rounded to float32, as a float Caffe net holds it) unless ``double`` is

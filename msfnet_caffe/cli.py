@@ -256,10 +256,13 @@ def _add_plot_log_command(commands) -> None:
 def _cmd_demo(args: argparse.Namespace, out) -> int:
     from msfnet_caffe.demo import DemoStopped, run_demo
 
-    if args.iterations is not None and args.iterations < 1:
-        raise UsageError(f"--iterations must be at least 1, got {args.iterations}")
+    for option, value in (("--iterations", args.iterations), ("--evaluate-every", args.evaluate_every),
+                          ("--pairs", args.pairs)):
+        if value is not None and value < 1:
+            raise UsageError(f"{option} must be at least 1, got {value}")
     try:
-        run_demo(iterations=args.iterations, pairs=args.pairs, progress=not args.no_progress)
+        run_demo(iterations=args.iterations, pairs=args.pairs, progress=not args.no_progress,
+                 evaluate_every=args.evaluate_every)
     except DemoStopped as stopped:
         return 128 + stopped.signum
     return 0
@@ -271,13 +274,16 @@ def _add_demo_command(commands) -> None:
                                description="Generate data/synthetic if needed, train MSFNet with "
                                            "prototxt/solver_synthetic.prototxt on the CPU, then print EPE and >3px "
                                            "on held-out pairs for the trained net, the untrained net and OpenCV's "
-                                           "StereoSGBM. Run from the repository root. It took about 6.5 min on an "
-                                           "AVX-512 machine with a 295 GFLOP/s float32 matmul and about 13 min on an "
-                                           "AVX2 AMD EPYC with 125 GFLOP/s; after a few training iterations it "
+                                           "StereoSGBM. Run from the repository root. It takes about 9.5 min on an "
+                                           "AVX2 AMD EPYC with a 125 GFLOP/s float32 matmul; after a few training "
+                                           "iterations it "
                                            "prints the time per iteration measured and the training time that "
                                            "projects.")
     demo.add_argument("--iterations", type=int, default=None, help="training iterations (default: the solver's)")
     demo.add_argument("--pairs", type=int, default=40, help="held-out pairs to evaluate (default: 40)")
+    demo.add_argument("--evaluate-every", type=int, default=None, metavar="K",
+                      help="the learning curve: evaluate the weights at iteration 0 and every K iterations on the "
+                           "held-out pairs (CSV and figure next to the snapshots)")
     demo.add_argument("--no-progress", action="store_true",
                       help="no progress line while training and no progress bar while evaluating")
     demo.set_defaults(run=_cmd_demo)
@@ -581,7 +587,7 @@ def _cmd_synthetic(args: argparse.Namespace, out) -> None:
 
     start = time.perf_counter()
     manifest = generate(args.out, args.train, args.test, args.height, args.width, args.seed, args.workers,
-                        progress_callback(args.progress, sys.stderr, unit="pair"))
+                        progress_callback(args.progress, sys.stderr, unit="pair"), max_disparity=args.max_disparity)
     s = manifest["stats"]
     print(f"wrote {args.train} TRAIN + {args.test} TEST pairs of {args.height}x{args.width} to {args.out} in "
           f"{time.perf_counter() - start:.1f} s; disparity {s['disparity_min']:.1f} to {s['disparity_max']:.1f} px, "
@@ -598,6 +604,9 @@ def _add_synthetic_command(commands) -> None:
                            help="output folder (missing, empty or a previous synthetic set)")
     for name in ("train", "test", "height", "width", "seed"):
         synthetic.add_argument(f"--{name}", type=int, default=DEFAULTS[name], help=f"default {DEFAULTS[name]}")
+    synthetic.add_argument("--max-disparity", type=float, default=DEFAULTS["max_disparity"], metavar="D",
+                           help="scale each scene's disparities down so that none exceeds D pixels (default: the "
+                                "scene's own, up to ~31 %% of the width)")
     synthetic.add_argument("--workers", type=int, default=None, help="processes (default: the usable CPUs)")
     _add_progress_argument(synthetic, "pairs")
     synthetic.set_defaults(run=_cmd_synthetic)

@@ -1,29 +1,38 @@
 """The main job, ``msfnet-caffe demo``: train MSFNet on the synthetic set on the CPU, then evaluate the trained
 snapshot on held-out synthetic pairs next to the untrained network and OpenCV's StereoSGBM.
 
-It takes about 6.5 min on a 2-core AVX-512 machine with a 295 GFLOP/s float32 matmul and about 13 min on a
-2-core AVX2 AMD EPYC with 125 GFLOP/s: the time is the CPU's. So the demo first prints this machine (CPU model,
+It takes about 9.5 min on a 2-core AVX2 AMD EPYC with a 125 GFLOP/s float32 matmul: the time is the CPU's. So the demo first prints this machine (CPU model,
 instruction set, matmul rate measured there and then) and, after the first few training iterations, the time
 per iteration it measured and the training time that projects (:class:`TrainingProjection`).
 
 Steps (each announced on stderr, with the solver's progress line while training and a progress bar of the pairs
 while evaluating):
 
-1. ``data/synthetic`` (200 TRAIN + 40 TEST pairs of 256 × 512, seed 0) is generated unless it is there.
+1. ``data/synthetic`` (400 TRAIN + 40 TEST pairs of 128 × 256, seed 0, disparities at most 32 px so that the
+   matches of a 128 × 128 training crop lie mostly inside it) is generated unless it is there with these
+   arguments (:data:`DATA_ARGUMENTS`; a set made with others is regenerated).
 2. ``prototxt/solver_synthetic.prototxt`` trains ``prototxt/msfnet_train_synthetic.prototxt`` (Adam, batch 2,
-   128 × 256 random crops) for its ``max_iter`` iterations (``--iterations`` overrides), exactly as
+   128 × 128 random crops) for its ``max_iter`` iterations (``--iterations`` overrides), exactly as
    ``msfnet-caffe train --solver prototxt/solver_synthetic.prototxt`` would, snapshots in ``snapshots/``.
-3. The TEST pairs (whole 256 × 512 frames; ``--pairs`` of them) are evaluated with
+3. The TEST pairs (whole 128 × 256 frames; ``--pairs`` of them) are evaluated with
    ``prototxt/msfnet_deploy.prototxt`` and the final snapshot, with the same net untrained (the solver's
-   initialisation, random_seed 0), and with StereoSGBM (:mod:`msfnet_caffe.classical`): EPE and > 3 px (the
-   paper's metrics, every pixel with ground truth; the synthetic disparities are all below 192; the mean over
-   the pairs) are printed as a table, and a figure of the first pair (left image, predictions, error map) is
-   written. StereoSGBM's unmatched pixels are filled by the KITTI devkit's background interpolation.
+   initialisation, random_seed 0), and with StereoSGBM (:mod:`msfnet_caffe.classical`, searching the set's
+   disparity range 0 ... 32 px): EPE and > 3 px (the paper's metrics, every pixel with ground truth; the mean
+   over the pairs) are printed as a table, and a figure of the first pair (left image, predictions, error map)
+   is written. StereoSGBM's unmatched pixels are filled by the KITTI devkit's background interpolation.
+4. With ``evaluate_every=K`` (``--evaluate-every K``), the learning curve: the weights at iteration 0 and every
+   K iterations are evaluated on the same pairs during training (:class:`LearningCurve`); after each
+   evaluation ``<snapshot_prefix>_curve.csv`` is rewritten and ``<snapshot_prefix>_curve.png`` redrawn (held-out
+   EPE and > 3 px against iterations, StereoSGBM's levels as lines; matplotlib, the ``[plot]`` extra), so a run
+   stopped early keeps its curve so far. The evaluation time is not counted in the training time printed.
 
 Paths are relative to the current directory (run it from the repository root, as Caffe's examples).
 """
 from __future__ import annotations
 
+import csv
+import io
+import json
 import sys
 import time
 from collections.abc import Callable
@@ -35,16 +44,22 @@ import numpy as np
 from msfnet_caffe.errors import MissingFileError
 from msfnet_caffe.progress import duration, erase_line
 
-__all__ = ["MEASURED_DURATIONS", "DemoStopped", "TrainingProjection", "run_demo"]
+__all__ = ["DATA_ARGUMENTS", "MEASURED_DURATIONS", "DemoStopped", "LearningCurve", "TrainingProjection",
+           "plot_curve", "run_demo"]
 
 SOLVER = "prototxt/solver_synthetic.prototxt"
 DEPLOY = "prototxt/msfnet_deploy.prototxt"
 DATA = Path("data/synthetic")
+# msfnet_caffe.data.synthetic.generate's arguments for DATA. The disparity limit keeps most matches of a 256-wide
+# training crop inside it (the scenes' own reach 31 % of the width, 160 px at 512 columns: a quarter of such
+# crops' pixels would have their match outside the crop).
+DATA_ARGUMENTS = {"train": 400, "test": 40, "height": 128, "width": 256, "seed": 0, "max_disparity": 32}
 
 
-# The whole demo's duration where it was measured (README, "The main job"), as (machine, minutes).
-MEASURED_DURATIONS = (("an AVX-512 machine with a 295 GFLOP/s matmul", 6.5),
-                      ("an AVX2 AMD EPYC with 125 GFLOP/s", 13.0))
+# The whole demo's duration where it was measured (README, "The main job"), as (machine, minutes): its training
+# there at 1.15 s per iteration (a quiet stretch of a `--iterations 4000` run, data loading included) for 400
+# iterations, plus about 1.5 min to generate the set and evaluate.
+MEASURED_DURATIONS = (("an AVX2 AMD EPYC with a 125 GFLOP/s matmul", 9.5),)
 # Iterations measured before the projection: the first is left out (one-off costs: workers, first-touch memory).
 PROJECTION_AFTER = 5
 
@@ -98,16 +113,130 @@ class TrainingProjection:
                  f"come on top)")
 
 
-def _ensure_data(stream: TextIO) -> None:
-    from msfnet_caffe.data.synthetic import generate
+def _data_arguments_of(manifest: dict) -> dict:
+    """The generate() arguments a synthetic set's manifest records (sets written before max_disparity: None)."""
+    splits = manifest.get("splits", {})
+    return {"train": splits.get("TRAIN"), "test": splits.get("TEST"), "height": manifest.get("height"),
+            "width": manifest.get("width"), "seed": manifest.get("seed"),
+            "max_disparity": manifest.get("max_disparity")}
 
-    if (DATA / "synthetic.json").exists():
-        _say(stream, f"using the synthetic set in {DATA}")
-        return
-    _say(stream, f"generating the synthetic set in {DATA} (200 + 40 pairs of 256 x 512) ...")
+
+def _ensure_data(stream: TextIO) -> None:
+    from msfnet_caffe.data.synthetic import MANIFEST, generate
+
+    wanted = dict(DATA_ARGUMENTS)
+    manifest = DATA / MANIFEST
+    if manifest.is_file():
+        try:
+            found = _data_arguments_of(json.loads(manifest.read_text()))
+        except (OSError, ValueError, AttributeError):
+            found = None
+        if found == wanted:
+            _say(stream, f"using the synthetic set in {DATA}")
+            return
+        differences = ", ".join(f"{key} {found[key]} (the demo's: {value})" for key, value in wanted.items()
+                                if found[key] != value) if found else "an unreadable manifest"
+        _say(stream, f"{DATA} holds a synthetic set made with other arguments ({differences}): regenerating it")
+    _say(stream, f"generating the synthetic set in {DATA} ({wanted['train']} + {wanted['test']} pairs of "
+                 f"{wanted['height']} x {wanted['width']}, disparities up to {wanted['max_disparity']} px) ...")
     start = time.perf_counter()
-    generate(DATA, train=200, test=40, height=256, width=512, seed=0)
+    generate(DATA, **wanted)
     _say(stream, f"generated in {time.perf_counter() - start:.1f} s")
+
+
+def _sgbm_config():
+    """StereoSGBM searching the demo set's whole disparity range (0 to its max_disparity, both included)."""
+    import math
+
+    from msfnet_caffe.classical import SGBMConfig
+
+    return SGBMConfig(max_disparity=math.floor(DATA_ARGUMENTS["max_disparity"]) + 1)
+
+
+class LearningCurve:
+    """A Solver callback: at every ``every``-th iteration, ``evaluate(solver)`` gives (EPE, > 3 px) of the current
+    weights on the held-out pairs; each row (iteration, training seconds so far, EPE, > 3 px) is said, the table
+    rewritten (atomically) to ``path`` as CSV and, with ``figure``, the curve redrawn there (``reference``: a
+    method's {"epe", "bad3"} drawn as lines), so a run stopped early leaves both up to its last evaluation. The
+    evaluation's own time is kept out of the training seconds. :meth:`record` adds a row by hand (iteration 0,
+    before training)."""
+
+    COLUMNS = ("iteration", "training_seconds", "epe", "bad3")
+
+    def __init__(self, every: int, evaluate: Callable[[object], tuple[float, float]], path: Path,
+                 say: Callable[[str], None], *, figure: Path | None = None,
+                 reference: tuple[str, dict[str, float]] | None = None,
+                 clock: Callable[[], float] = time.perf_counter):
+        if every < 1:
+            raise ValueError(f"LearningCurve: every must be at least 1, got {every}")
+        self.every, self.evaluate, self.path, self.say, self.clock = every, evaluate, Path(path), say, clock
+        self.figure, self.reference = figure, reference
+        self.rows: list[tuple[int, float, float, float]] = []
+        self._training_seconds = 0.0
+        self._since: float | None = None  # the end of the last evaluation (training runs from there)
+
+    def start(self) -> None:
+        """Training starts now (the clock for the training seconds)."""
+        self._since = self.clock()
+
+    def training_seconds(self) -> float:
+        """The training time so far, the evaluations left out."""
+        running = self.clock() - self._since if self._since is not None else 0.0
+        return self._training_seconds + running
+
+    def record(self, iteration: int, epe: float, bad3: float) -> None:
+        self.rows.append((iteration, round(self._training_seconds, 1), epe, bad3))
+        self.say(f"held-out pairs at iteration {iteration}: EPE {epe:.2f} px, > 3 px {bad3:.2f} %")
+        self._write()
+        if self.figure is not None:
+            plot_curve(self.rows, self.figure, self.reference)
+
+    def __call__(self, solver) -> None:
+        if solver.iter % self.every:
+            return
+        if self._since is not None:
+            self._training_seconds += self.clock() - self._since
+        epe, bad3 = self.evaluate(solver)
+        self.record(solver.iter, epe, bad3)
+        self._since = self.clock()
+
+    def _write(self) -> None:
+        from msfnet_caffe.atomic import write_atomically
+
+        text = io.StringIO()
+        writer = csv.writer(text, lineterminator="\n")
+        writer.writerow(self.COLUMNS)
+        writer.writerows(self.rows)
+        write_atomically(self.path, text.getvalue().encode(), parents=True)
+
+
+def plot_curve(rows, path: Path, reference: tuple[str, dict[str, float]] | None = None) -> bool:
+    """Draws a learning curve (rows of (iteration, training seconds, EPE, > 3 px)) into the PNG ``path``: EPE and
+    > 3 px against iterations, ``reference`` (name, {"epe", "bad3"}) as horizontal lines. Needs matplotlib (the
+    ``[plot]`` extra): False, and nothing written, without it."""
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return False
+    from msfnet_caffe.training_log import write_png
+
+    iterations = [row[0] for row in rows]
+    figure, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for axis, column, key, label in ((axes[0], 2, "epe", "EPE (px)"), (axes[1], 3, "bad3", "> 3 px (%)")):
+        axis.plot(iterations, [row[column] for row in rows], marker="o", markersize=3, label="MSFNet")
+        if reference is not None:
+            name, levels = reference
+            axis.axhline(levels[key], color="tab:red", linestyle="--", label=f"{name} ({levels[key]:.2f})")
+        axis.set_xlabel("training iteration")
+        axis.set_ylabel(label)
+        axis.set_yscale("log")
+        axis.grid(True, which="both", alpha=0.3)
+        axis.legend(fontsize=8)
+    figure.suptitle(f"MSFNet on the synthetic set, held-out pairs ({len(rows)} evaluations)")
+    write_png(figure, path)
+    return True
 
 
 def _solver_with(iterations: int | None):
@@ -130,16 +259,14 @@ def _solver_with(iterations: int | None):
 
 
 def run_demo(*, iterations: int | None = None, pairs: int = 40, stream: TextIO | None = None,
-             progress: bool = True) -> dict[str, dict[str, float]]:
+             progress: bool = True, evaluate_every: int | None = None) -> dict[str, dict[str, float]]:
     """Runs the demo (see the module docstring) and returns {method: {"epe": ..., "bad3": ...}}."""
     import torch
 
-    from msfnet_caffe.classical import SGBMConfig, sgbm_disparity
+    from msfnet_caffe.classical import sgbm_disparity
     from msfnet_caffe.data import SyntheticStereo
     from msfnet_caffe.inference import DisparityPredictor
-    from msfnet_caffe.metrics import MetricAccumulator
     from msfnet_caffe.net_io import save
-    from msfnet_caffe.progress import progress_bar
     from msfnet_caffe.solver import Solver, read_solver_parameter
     from msfnet_caffe.timing import describe_machine
     from msfnet_caffe.train import SignalHandler, train
@@ -153,22 +280,52 @@ def run_demo(*, iterations: int | None = None, pairs: int = 40, stream: TextIO |
     solver_source = _solver_with(iterations)
     spec = read_solver_parameter(solver_source)
     max_iter = spec.params.max_iter
+    test_set = SyntheticStereo(str(DATA), split="TEST", targets=("disparity",))
+    held_out = [_pair(test_set[index]) for index in range(min(pairs, len(test_set)))]
 
     # The untrained net: the solver's own initialisation (same random_seed), saved before any update.
     untrained = Path(f"{spec.snapshot_prefix}_untrained.caffemodel")
     save(Solver(spec, device=torch.device("cpu")).net, untrained)
+    sgbm = _sgbm_config()
+    sgbm_method = ("StereoSGBM", lambda left, right: sgbm_disparity(left.astype(np.uint8), right.astype(np.uint8),
+                                                                    sgbm, bgr=True))
 
     _say(stream, f"this machine: {describe_machine(matmul_repeats=3).describe()}")
-    _say(stream, "the whole demo took " + " and ".join(f"about {minutes:g} min on {machine}"
+    _say(stream, "the whole demo takes " + " and ".join(f"about {minutes:g} min on {machine}"
                                                        for machine, minutes in MEASURED_DURATIONS)
          + f"; the time per iteration measured here, and what it projects, follows after {PROJECTION_AFTER + 1} "
            f"iterations")
+    callbacks = [TrainingProjection(max_iter, lambda text: _say(stream, text))]
+    curve = None
+    if evaluate_every is not None:
+        weights = Path(f"{spec.snapshot_prefix}_curve_weights.caffemodel")
+
+        def evaluate_current(solver) -> tuple[float, float]:
+            save(solver.net, weights)
+            result = _evaluate([("MSFNet", DisparityPredictor(DEPLOY, weights).predict)], held_out)["MSFNet"]
+            return result["epe"], result["bad3"]
+
+        figure = Path(f"{spec.snapshot_prefix}_curve.png")
+        start_results = _evaluate([("MSFNet", DisparityPredictor(DEPLOY, untrained).predict), sgbm_method],
+                                  held_out)
+        sgbm_level = start_results["StereoSGBM"]
+        _say(stream, f"learning curve: the weights every {evaluate_every} iterations evaluated on {len(held_out)} "
+                     f"held-out pairs, in {Path(f'{spec.snapshot_prefix}_curve.csv')} and {figure}; StereoSGBM "
+                     f"there: EPE {sgbm_level['epe']:.2f} px, > 3 px {sgbm_level['bad3']:.2f} %")
+        curve = LearningCurve(evaluate_every, evaluate_current, Path(f"{spec.snapshot_prefix}_curve.csv"),
+                              lambda text: _say(stream, text), figure=figure, reference=("StereoSGBM", sgbm_level))
+        curve.record(0, start_results["MSFNet"]["epe"], start_results["MSFNet"]["bad3"])
+        if not plot_curve(curve.rows, figure):
+            _say(stream, "no figure of the learning curve: it needs matplotlib (pip install 'msfnet-caffe[plot]')")
+            curve.figure = None
+        callbacks.append(curve)
     _say(stream, f"training MSFNet on {DATA} for {max_iter} iterations on the CPU ({SOLVER}) ...")
-    projection = TrainingProjection(max_iter, lambda text: _say(stream, text))
     signals = SignalHandler()  # SIGINT and SIGTERM: snapshot and stop, as train's defaults
     start = time.perf_counter()
+    if curve is not None:
+        curve.start()
     solver = train(solver_source if isinstance(solver_source, str) else _written(solver_source, spec),
-                   progress=progress, quiet=True, stream=stream, gpu="cpu", callbacks=[projection],
+                   progress=progress, quiet=True, stream=stream, gpu="cpu", callbacks=callbacks,
                    signals=signals)
     seconds = time.perf_counter() - start
     trained = Path(f"{spec.snapshot_prefix}_iter_{solver.iter}.caffemodel")
@@ -176,48 +333,66 @@ def run_demo(*, iterations: int | None = None, pairs: int = 40, stream: TextIO |
         _say(stream, f"training stopped by {signals.stopped_by.name} at iteration {solver.iter}; snapshot {trained}; "
                      f"the evaluation is skipped")
         raise DemoStopped(signals.stopped_by)
+    if curve is not None:
+        seconds = curve.training_seconds()
     _say(stream, f"trained {solver.iter} iterations in {seconds:.0f} s ({seconds / max(solver.iter, 1):.2f} s per "
                  f"iteration); snapshot {trained}")
 
-    test_set = SyntheticStereo(str(DATA), split="TEST", targets=("disparity",))
-    count = min(pairs, len(test_set))
-    predictors = {"MSFNet trained": DisparityPredictor(DEPLOY, trained),
-                  "MSFNet untrained": DisparityPredictor(DEPLOY, untrained)}
-    SGBM = SGBMConfig(max_disparity=192)  # noqa: N806 - covers the synthetic set's range at 512 columns
-    # SGBM leaves pixels without a match: they are filled by the KITTI devkit's background interpolation, as
-    # the benchmark does with every sparse submission (the nets predict every pixel).
+    methods = [("MSFNet trained", DisparityPredictor(DEPLOY, trained).predict),
+               ("MSFNet untrained", DisparityPredictor(DEPLOY, untrained).predict), sgbm_method]
+    _say(stream, f"evaluating on {len(held_out)} held-out pairs, three methods each ...")
+    first: dict[str, np.ndarray] = {}
+    results = _evaluate(methods, held_out, progress=progress, stream=stream, keep_first=first)
+    lines = [f"{'method (' + str(len(held_out)) + ' held-out synthetic pairs)':42s} {'EPE (px)':>9s} "
+             f"{'>3px (%)':>9s}"]
+    for name, result in results.items():
+        lines.append(f"{name:42s} {result['epe']:9.2f} {result['bad3']:9.2f}")
+    for line in lines:
+        print(line, file=sys.stdout if stream is sys.stderr else stream, flush=True)
+    left, _, gt, _ = held_out[0]
+    _figure((left, gt, first), Path(f"{spec.snapshot_prefix}_demo.png"), stream)
+    if curve is not None and curve.figure is not None:
+        _say(stream, f"learning curve (held-out EPE and > 3 px against iterations, StereoSGBM as lines) in "
+                     f"{curve.figure}")
+    return results
+
+
+def _pair(sample) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
+    """(left, right, ground truth, id) of a dataset sample: HWC BGR images, an (H, W) disparity."""
+    left = np.ascontiguousarray(sample["left"].numpy().transpose(1, 2, 0))
+    right = np.ascontiguousarray(sample["right"].numpy().transpose(1, 2, 0))
+    return left, right, sample["disparity"].numpy()[0], sample["id"]
+
+
+def _evaluate(methods, pairs, *, progress: bool = False, stream: TextIO | None = None,
+              keep_first: dict | None = None) -> dict[str, dict[str, float]]:
+    """{name: {"epe", "bad3"}}: each method (name, predict(left, right) -> disparity) on every pair, the mean over
+    the pairs of EPE and > 3 px over every pixel with ground truth. StereoSGBM leaves pixels without a match:
+    they are filled by the KITTI devkit's background interpolation, as the benchmark does with every sparse
+    submission (the nets predict every pixel). ``keep_first`` receives the first pair's predictions."""
+    from msfnet_caffe.metrics import MetricAccumulator
+    from msfnet_caffe.progress import progress_bar
+
     accumulators = {name: MetricAccumulator(max_disparity=None, interpolate_missing=name == "StereoSGBM")
-                    for name in [*predictors, "StereoSGBM"]}
-    first = None
-    _say(stream, f"evaluating on {count} held-out pairs, three methods each ...")
+                    for name, _ in methods}
     # Pairs done, rate and ETA: in place on a terminal, a plain line every few seconds elsewhere.
-    bar = progress_bar(count, progress, stream)
+    bar = progress_bar(len(pairs), progress, stream) if stream is not None else None
     try:
-        for index in range(count):
-            sample = test_set[index]
-            left = np.ascontiguousarray(sample["left"].numpy().transpose(1, 2, 0))
-            right = np.ascontiguousarray(sample["right"].numpy().transpose(1, 2, 0))
-            gt = sample["disparity"].numpy()[0]
-            outputs = {name: predictor.predict(left, right) for name, predictor in predictors.items()}
-            outputs["StereoSGBM"] = sgbm_disparity(left.astype(np.uint8), right.astype(np.uint8), SGBM, bgr=True)
-            for name, disparity in outputs.items():
+        for index, (left, right, gt, sample_id) in enumerate(pairs):
+            for name, predict in methods:
+                disparity = predict(left, right)
                 accumulators[name].update(disparity, gt)
-            if first is None:
-                first = (left, gt, outputs)
+                if keep_first is not None and index == 0:
+                    keep_first[name] = disparity
             if bar is not None:
-                bar.update(index + 1, sample["id"])
+                bar.update(index + 1, sample_id)
     finally:
         if bar is not None:
             bar.close()  # before the table, which may go to the same terminal
     results = {}
-    lines = [f"{'method (' + str(count) + ' held-out synthetic pairs)':42s} {'EPE (px)':>9s} {'>3px (%)':>9s}"]
     for name, accumulator in accumulators.items():
         summary = accumulator.image_mean().all
         results[name] = {"epe": float(summary.epe), "bad3": float(summary.bad[3])}
-        lines.append(f"{name:42s} {summary.epe:9.2f} {summary.bad[3]:9.2f}")
-    for line in lines:
-        print(line, file=sys.stdout if stream is sys.stderr else stream, flush=True)
-    _figure(first, Path(f"{spec.snapshot_prefix}_demo.png"), stream)
     return results
 
 

@@ -19,8 +19,8 @@ that depend on the images, and a ``PFMWriter`` that writes the result. Its demo 
   one per line, as the script writes them) and the filled template next to them as ``tmp/deploy.prototxt``;
   a relative ``image_data_param.source`` is read from that folder (the script runs Caffe from the folder that
   holds ``tmp/``); a relative ``writer_param.folder`` (or ``file``) is taken under the output folder;
-- layers without a name (the fork's templates leave their Silence layers unnamed, which Caffe accepts) are
-  named ``<type>_<index>``;
+- layers without a name (the fork's templates leave their Silence layers unnamed) are built as they are: the
+  Net accepts them as Caffe does;
 - the net is built in the TEST phase, the weights are copied by layer name (``Net::CopyTrainedLayersFrom``,
   :func:`~msfnet_caffe.net_io.copy_from`), and it runs one forward pass per pair, pass i with the net's
   iteration i (``caffe test``'s ``set_iter``), which numbers the PFMWriter's files.
@@ -44,7 +44,7 @@ import torch
 import msfnet_caffe.layers  # noqa: F401  (registers the layer types, whose classes say what each reads and writes)
 from msfnet_caffe.errors import LocatedError, MissingFileError, UsageError, require_file
 from msfnet_caffe.layers.registry import registered_class
-from msfnet_caffe.proto import Field, Location, Message, parse
+from msfnet_caffe.proto import Location, Message, parse
 
 __all__ = ["DIVISOR", "DeployResult", "LIST_FILES", "dispnetc_template", "fill_template", "image_size", "input_fed_net",
            "run_deploy", "template_values"]
@@ -148,15 +148,6 @@ def _rebase(message: Message, read_base: str, written_base: str) -> None:
                             item.value = os.path.normpath(os.path.join(base, item.value))
 
 
-def _name_unnamed_layers(message: Message) -> None:
-    """Names each layer without a name ``<type>_<index>`` (the fork's templates leave their Silence layers
-    unnamed; Caffe accepts that, the project's Net needs names; such a layer matches no weights either way)."""
-    for index, layer in enumerate(message.get_all("layer")):
-        if isinstance(layer, Message) and not layer.get("name"):
-            layer.fields.insert(0, Field("name", f"{layer.get('type', 'layer')}_{index}", layer.line, layer.column,
-                                         layer.filename))
-
-
 def input_fed_net(template: str | os.PathLike, width: int, height: int) -> str:
     """The template filled for ``width`` × ``height`` as a deploy net that ``msfnet-caffe test`` / ``infer``
     feed: each ImageData layer becomes an Input layer of its first top (1 × C × height × width, C = 3, or 1
@@ -235,7 +226,6 @@ def run_deploy(template: str | os.PathLike, weights: str | os.PathLike | None, l
                 handle.writelines(f"{pair[index]}\n" for pair in pairs)
         Path(work, "tmp", "deploy.prototxt").write_text(filled)
         message = parse(filled, template)
-        _name_unnamed_layers(message)
         _rebase(message, work, out_dir)
         net = Net(message, "TEST")
         if weights is not None:

@@ -89,8 +89,9 @@ class DisparityPredictor:
             shapes = {blob: (1, 3, height, width) for blob in (self.left_blob, self.right_blob)}
             net = Net(with_input_shapes(self.message, shapes), Phase.TEST, seed=0)
             source = self._weights_source
-            for name, layer in zip(net.layer_names, net.layers):
-                for target, value in zip(layer.blobs, source.params.get(name, [])):
+            # Both nets come from the same definition, so layer i is layer i (names can be "" and repeat).
+            for layer, source_layer in zip(net.layers, source.layers):
+                for target, value in zip(layer.blobs, source_layer.blobs):
                     target.data = value.data  # the same storage: one copy of the weights for every size
             self._nets[key] = net.to(self.device).eval()
         return self._nets[key]

@@ -124,14 +124,20 @@ class Net(nn.Module):
     ``keep_history=True``, ``blob_history`` every value a blob name was bound to, in order (more than one for
     in-place layers) and the split readers' aliases (else it is empty). ``layers`` / ``layer_names`` are in
     execution order, ``params[layer]`` is the layer's list of Caffe blobs (weight, bias) in Caffe's shapes.
+    A layer may have no name, as in Caffe: its ``layer_names`` entry is ``""`` and messages call it by its
+    index (``layer #7 (Silence)``); the Net keys its own per-layer state by index.
     """
 
     def __init__(self, model: str | os.PathLike | Message, phase: Phase | int | str = Phase.TEST, *, level: int = 0,
-                 stages: Iterable[str] = (), seed: int | None = None, keep_history: bool = False):
+                 stages: Iterable[str] = (), seed: int | None = None, keep_history: bool = False,
+                 in_place: bool = True):
         super().__init__()
         # Every value of every blob and the split readers' own views (tests, debugging); off by default, since
         # holding the values an in-place layer replaced costs memory and time that Caffe does not spend.
         self.keep_history = keep_history
+        # Let in-place layers write over their bottom's tensor where that is safe (see forward); False keeps
+        # every value in its own tensor, as keep_history does.
+        self.in_place = in_place
         message = upgrade_net(self._load(model))  # legacy V1 `layers { }` become `layer { }`, as in Caffe
         net = net_parameter_schema().read(message)
         self.name = net.name
@@ -148,7 +154,11 @@ class Net(nn.Module):
         self.fed_blobs: dict[str, Shape] = {}
         self.loss_weights: dict[str, float] = {}
         self._param_infos: list[ParamInfo] = []
-        self._detached_bottoms: dict[str, tuple[int, ...]] = {}
+        # Layer index -> its bottoms with propagate_down: false (by index: names can be "" and repeat).
+        self._detached_bottoms: dict[int, tuple[int, ...]] = {}
+        # Layer index -> (without autograd, with autograd): whether its top 0 may be written over bottom 0's
+        # tensor (see _plan_in_place); only the layers where either is true.
+        self._in_place_modes: dict[int, tuple[bool, bool]] = {}
         # The current value of each blob, and every value in the order they were made.
         self._versions: dict[str, _BlobVersion] = {}
         self._all_versions: list[_BlobVersion] = []
@@ -211,15 +221,16 @@ class Net(nn.Module):
         """Caffe's FilterNet: include rules (any met keeps) or exclude rules (any met drops), not both."""
         if layer.include and layer.exclude:
             raise LayerError(layer.location, layer.name, layer.type,
-                             "specify either include rules or exclude rules, not both")
+                             "specify either include rules or exclude rules, not both", layer_index=len(self.layers))
         if layer.include:
             return any(_rule_met(r, self.phase, self.level, self.stages) for r in layer.include)
         return not any(_rule_met(r, self.phase, self.level, self.stages) for r in layer.exclude)
 
     def _create(self, layer_params: Params) -> Layer:
-        # Caffe gives every layer the net's phase.
-        layer = registry.create_layer(layer_params, phase=self.phase)
-        if layer.spec.name in self.layer_names:
+        # Caffe gives every layer the net's phase. A layer may have no name (Caffe's Net::Init never asks for
+        # one): it keeps the name "" and is told apart by its index, so any number of them may be nameless.
+        layer = registry.create_layer(layer_params, phase=self.phase, index=len(self.layers))
+        if layer.spec.name and layer.spec.name in self.layer_names:
             raise layer.error(f"a layer named '{layer.spec.name}' already exists")
         return layer
 
@@ -243,12 +254,13 @@ class Net(nn.Module):
         if propagate and len(propagate) != len(spec.bottoms):
             raise layer.error(f"propagate_down must be given once per bottom ({len(spec.bottoms)}), got "
                               f"{len(propagate)}", spec.layer.location_of("propagate_down"))
-        self._detached_bottoms[spec.name] = tuple(i for i, flag in enumerate(propagate) if not flag)
+        self._detached_bottoms[len(self.layers)] = tuple(i for i, flag in enumerate(propagate) if not flag)
         log.info("Setting up %s", spec.name)
         top_shapes = layer.setup([self.blob_shapes[b] for b in spec.bottoms], generator)
         layer.generator = generator
         for index, bottom in enumerate(spec.bottoms):
             self._versions[bottom].readers.append(_BlobReader(len(self.layers), index))
+        self._plan_in_place(layer)
         weights = self._loss_weights(layer)
         for index, (top, shape, weight) in enumerate(zip(spec.tops, top_shapes, weights)):
             self.blob_shapes[top] = shape
@@ -263,6 +275,32 @@ class Net(nn.Module):
         self._share_params(layer, shared)
         self.layers.append(layer)
         self.layer_names.append(spec.name)
+
+    def _plan_in_place(self, layer: Layer) -> None:
+        """Whether this layer's forward may write its top 0 over bottom 0's tensor, without and with autograd;
+        called after its reads were recorded, before its tops are. Caffe's in-place layers (top 0 named as
+        bottom 0) qualify when the layer can compute so (``can_compute_in_place``), the value it replaces is read
+        by no other layer (an earlier reader could hold it, or a view of it, for its backward or as its own top),
+        is not detached for it (``propagate_down: false``), and came from a layer whose top may be overwritten
+        (``may_overwrite_top``: a tensor of its own, and with autograd not read by that layer's backward); fed
+        blobs never qualify, since the caller owns them."""
+        spec = layer.spec
+        if not spec.bottoms or not spec.tops or spec.bottoms[0] != spec.tops[0]:
+            return
+        if 0 in self._detached_bottoms[len(self.layers)]:
+            return
+        version = self._versions[spec.bottoms[0]]
+        if version.producer == "input" or version.readers != [_BlobReader(len(self.layers), 0)]:
+            return
+        # The value's producer: the latest layer with this top (a blob's current value is its latest top).
+        producer = next(self.layers[i] for i in reversed(range(len(self.layers)))
+                        if version.blob in self.layers[i].spec.tops)
+        if producer.feeds_tops:
+            return
+        modes = tuple(layer.can_compute_in_place(autograd) and producer.may_overwrite_top(version.top_index, autograd)
+                      for autograd in (False, True))
+        if any(modes):
+            self._in_place_modes[len(self.layers)] = modes
 
     def _new_version(self, blob: str, producer: str, top_index: int) -> None:
         version = _BlobVersion(blob, producer, top_index, [])
@@ -313,7 +351,8 @@ class Net(nn.Module):
 
     @property
     def params(self) -> dict[str, list[nn.Parameter]]:
-        """Layer name -> its Caffe blobs, for the layers that have any."""
+        """Layer name -> its Caffe blobs, for the layers that have any. Layers without a name share the key
+        ``""`` (the last of them wins, as in pycaffe's ``net.params``); ``layers[i].blobs`` reaches each."""
         return {name: list(layer.blobs) for name, layer in zip(self.layer_names, self.layers) if len(layer.blobs)}
 
     @property
@@ -350,7 +389,7 @@ class Net(nn.Module):
             spec = layer.spec
             if layer.feeds_tops:
                 continue
-            detached = self._detached_bottoms[spec.name]
+            detached = self._detached_bottoms[layer_index]
             bottoms = []
             for i, name in enumerate(spec.bottoms):
                 value = blobs[name]
@@ -359,7 +398,17 @@ class Net(nn.Module):
                     value = value.view_as(value)  # this reader's own node: its gradient is the branch's
                     history[split] = [value]
                 bottoms.append(value.detach() if i in detached else value)
-            outputs = layer(*bottoms)
+            modes = self._in_place_modes.get(layer_index) if self.in_place and not self.keep_history else None
+            if modes is not None and modes[torch.is_grad_enabled()]:
+                # Caffe's top == bottom: the layer writes its top over the value it replaces (no other layer
+                # reads that value; see _plan_in_place), which saves a pass's allocation and memory traffic.
+                layer.overwrite_bottom = True
+                try:
+                    outputs = layer(*bottoms)
+                finally:
+                    layer.overwrite_bottom = False
+            else:
+                outputs = layer(*bottoms)
             for top, value in zip(spec.tops, outputs):
                 blobs[top] = value
                 if self.keep_history:

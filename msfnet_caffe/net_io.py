@@ -5,6 +5,10 @@
 :class:`~msfnet_caffe.caffemodel.CaffeModel`) into a net, matching layers by name exactly as Caffe does:
 
 - a layer of the file that the net lacks is ignored (Caffe: ``Ignoring source layer ...``);
+- a file layer goes to the *first* net layer of its name, as Caffe searches. Only layers without a name
+  (``""``) can share a name in a net, so every file layer without a name is copied into the net's first layer
+  without a name (and a later one is never a target): a net whose nameless layers differ in their number of
+  blobs cannot load a file that has several of them, as in Caffe;
 - a net layer that the file lacks keeps its initialisation (logged at INFO; Caffe is silent);
 - for a matched layer the number of blobs must be equal and every blob's shape must be the net's shape
   (Caffe's ``Blob::ShapeEquals``: a blob stored with the legacy num/channels/height/width is accepted when the
@@ -57,8 +61,8 @@ class CopySummary:
 
     ``copied``: the net layers with blobs whose blobs were copied, in file order (once each, even when the file
     repeats the name); ``ignored``: the file's layer names the net does not have, in file order (once each);
-    ``missing``: the net layers with blobs that the file does not have (they keep their initialisation), in net
-    order; ``source``: the file the weights came from.
+    ``missing``: the net layers with blobs that no file layer was copied into (they keep their initialisation),
+    in net order (``""`` for one without a name); ``source``: the file the weights came from.
     """
 
     copied: list[str] = field(default_factory=list)
@@ -73,12 +77,29 @@ def _legacy_shape_matches(expected: tuple[int, ...], found: tuple[int, ...]) -> 
     return len(expected) <= 4 and (1,) * (4 - len(expected)) + expected == found
 
 
-def _check_layer(source: str, layer: CaffeLayer, params: list[torch.nn.Parameter]) -> list[np.ndarray]:
+def _net_layer_words(index: int, target) -> str:
+    """A net layer without a name as messages name it: ``#7 (Convolution)``."""
+    spec = getattr(target, "spec", None)
+    return f"#{index} ({spec.type})" if spec is not None else f"#{index}"
+
+
+def _layer_words(layer: CaffeLayer, index: int, target) -> str:
+    """The file layer as messages name it: ``layer 'conv1'``, or for one without a name the net layer it went
+    to and why."""
+    if layer.name:
+        return f"layer {layer.name!r}"
+    return (f"the layer without a name (copied into the net's first layer without a name, "
+            f"{_net_layer_words(index, target)}, as Caffe matches layers by name)")
+
+
+def _check_layer(source: str, layer: CaffeLayer, params: list[torch.nn.Parameter],
+                 words: str | None = None) -> list[np.ndarray]:
     """The file layer's blobs checked against the net layer's parameters (Caffe's CHECKs), reshaped where the
-    legacy 4-D shape is accepted."""
+    legacy 4-D shape is accepted. ``words`` names the layer in messages (default ``layer 'name'``)."""
+    words = words or f"layer {layer.name!r}"
     if len(layer.blobs) != len(params):
         raise CaffeWeightsError(
-            f"{source}: incompatible number of blobs for layer {layer.name!r}: the net has {len(params)}, the "
+            f"{source}: incompatible number of blobs for {words}: the net has {len(params)}, the "
             f"weights file has {len(layer.blobs)} (net shapes {[list(p.shape) for p in params]}, file shapes "
             f"{[list(b.shape) for b in layer.blobs]})")
     arrays = []
@@ -91,7 +112,7 @@ def _check_layer(source: str, layer: CaffeLayer, params: list[torch.nn.Parameter
             arrays.append(blob.reshape(expected))
         else:
             raise CaffeWeightsError(
-                f"{source}: cannot copy blob {i} of layer {layer.name!r}: shape mismatch: the net's shape is "
+                f"{source}: cannot copy blob {i} of {words}: shape mismatch: the net's shape is "
                 f"{shape_str(expected)}, the weights file's shape is {shape_str(blob.shape)}"
                 f"{' (legacy num/channels/height/width)' if legacy else ''}; to learn this layer's parameters "
                 f"from scratch rather than copying them, rename the layer")
@@ -106,23 +127,29 @@ def copy_from(net, path_or_model) -> CopySummary:
     on any error."""
     model = path_or_model if isinstance(path_or_model, CaffeModel) else read_caffemodel(
         os.fspath(path_or_model) if isinstance(path_or_model, os.PathLike) else path_or_model)
-    layers = dict(zip(net.layer_names, net.layers))
+    # Name -> index of the first net layer of that name (Caffe's linear search stops at the first).
+    first: dict[str, int] = {}
+    for index, name in enumerate(net.layer_names):
+        first.setdefault(name, index)
     summary = CopySummary(source=model.source)
     plan: list[tuple[str, list[torch.nn.Parameter], list[np.ndarray]]] = []
+    targets: set[int] = set()
     for layer in model.layers:
-        target = layers.get(layer.name)
-        if target is None:
+        index = first.get(layer.name)
+        if index is None:
             if layer.name not in summary.ignored:
                 log.info("Ignoring source layer %s", layer.name)
                 summary.ignored.append(layer.name)
             continue
+        target = net.layers[index]
+        targets.add(index)
         params = list(target.blobs)
         custom = getattr(target, "custom_copy", None)
         if custom is not None:  # the fork's CustomCopyBlobs: the layer checks and copies its own blobs
             log.info("Copying source layer %s (the layer's own copy)", layer.name)
             plan.append((layer.name, params, custom(model.source, layer)))
             continue
-        arrays = _check_layer(model.source, layer, params)
+        arrays = _check_layer(model.source, layer, params, _layer_words(layer, index, target))
         log.info("Copying source layer %s", layer.name)
         plan.append((layer.name, params, arrays))
     with torch.no_grad():
@@ -134,17 +161,18 @@ def copy_from(net, path_or_model) -> CopySummary:
                     param.copy_(torch.from_numpy(np.ascontiguousarray(array)).to(param.dtype))
             if params and name not in summary.copied:
                 summary.copied.append(name)
-    present = {layer.name for layer in model.layers}
-    for name, layer in layers.items():
-        if len(layer.blobs) and name not in present:
-            log.info("Layer %s is not in %s: it keeps its initialisation", name, model.source)
+    for index, (name, layer) in enumerate(zip(net.layer_names, net.layers)):
+        if len(layer.blobs) and index not in targets:
+            log.info("Layer %s is not in %s: it keeps its initialisation",
+                     name or f"{_net_layer_words(index, layer)} (without a name)", model.source)
             summary.missing.append(name)
     return summary
 
 
 def to_caffe_layers(net) -> list[CaffeLayer]:
     """The net's layers as :class:`CaffeLayer` records (what :func:`save` writes): name, type, bottoms, tops,
-    the net's phase and the blobs as float32 arrays, in net order."""
+    the net's phase and the blobs as float32 arrays, in net order. A layer without a name keeps the name ``""``,
+    which the file leaves out as Caffe's ``ToProto`` does (it copies a LayerParameter whose name was never set)."""
     phase = Phase.of(net.phase)
     out = []
     for name, layer in zip(net.layer_names, net.layers):

@@ -30,7 +30,7 @@ from pathlib import Path
 from msfnet_caffe.atomic import atomic_path, write_atomically
 from msfnet_caffe.errors import FileError
 
-__all__ = ["LogTable", "TrainingLog", "parse_log", "plot_log", "write_csv"]
+__all__ = ["LogTable", "TrainingLog", "parse_log", "plot_log", "write_csv", "write_png"]
 
 _NUMBER = r"([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?|[-+]?(?:nan|inf))"
 _PREFIX = re.compile(r"^[IWEF](\d\d)(\d\d) (\d\d):(\d\d):(\d\d(?:\.\d+)?)\s")
@@ -162,10 +162,17 @@ def plot_log(log: TrainingLog, path: str | os.PathLike, title: str = "") -> Path
     axes[-1, 0].set_xlabel("iteration")
     if title:
         figure.suptitle(title)
-    figure.tight_layout()
+    write_png(figure, path)
+    return path
+
+
+def write_png(figure, path: str | os.PathLike) -> None:
+    """Lays out a matplotlib figure, writes it to the PNG ``path`` atomically and closes it (also on error)."""
+    import matplotlib.pyplot as plt
+
     try:
+        figure.tight_layout()
         with atomic_path(path, suffix=".png") as temporary:
             figure.savefig(temporary, dpi=100)
     finally:
         plt.close(figure)
-    return path

@@ -136,9 +136,97 @@ def test_declaration_counts_and_one_declaration_per_message():
     for schema in _all_messages():
         assert by_name.setdefault(schema.name, schema) is schema, schema.name
     messages = cl.layer_parameter_messages()
-    assert len(messages) == 48 + 13 + 1  # BVLC master's xxx_param (with transform_param), the forks', ours
+    assert len(messages) == 48 + 14 + 1  # BVLC master's xxx_param (with transform_param), the forks', ours
     assert "loss_param" in cl.LAYER_PARAMETER.fields and "blobs" in cl.LAYER_PARAMETER.fields
     assert list(cl.LAYER_PARAMETER.fields)[:len(LAYER_PARAMETER_BASE.fields)] == list(LAYER_PARAMETER_BASE.fields)
+
+
+# The lmb-freiburg fork's own messages as its caffe.proto declares them (the later version, with accum_param,
+# black_augmentation_param and ResampleParameter.factor): field name, caffe.proto type, default (None: no default
+# written there, or repeated), in declaration order. The generated test above reads every field; this one pins
+# the names, types and defaults to the fork's declaration.
+FORK_DECLARATIONS = {
+    "AccumParameter": [("top_height", "uint32", 0), ("top_width", "uint32", 0),
+                       ("size_divisible_by", "uint32", 0), ("have_reference", "bool", False)],
+    "BlackAugmentationParameter": [("black", "RandomGeneratorParameter", None),
+                                   ("border", "RandomGeneratorParameter", None)],
+    "RandomGeneratorParameter": [("rand_type", "string", "uniform"), ("exp", "bool", False), ("mean", "float", 0.0),
+                                 ("spread", "float", 0.0), ("prob", "float", 1.0), ("apply_schedule", "bool", True),
+                                 ("discretize", "bool", False), ("multiplier", "float", 1.0)],
+    "L1LossParameter": [("l2_per_location", "bool", False), ("l2_prescale_by_channels", "bool", False),
+                        ("normalize_by_num_entries", "bool", False), ("epsilon", "float", 1e-2),
+                        ("plateau", "float", 0.0)],
+    "CorrelationParameter": [("pad", "uint32", 0), ("kernel_size", "uint32", None),
+                             ("max_displacement", "uint32", None), ("stride_1", "uint32", 1),
+                             ("stride_2", "uint32", 1), ("single_direction", "int32", 0), ("do_abs", "bool", False),
+                             ("correlation_type", "CorrelationType", 0)],
+    "DownsampleParameter": [("top_height", "uint32", 0), ("top_width", "uint32", 0)],
+    "ReaderParameter": [("file", "string", None), ("num", "uint32", 1)],
+    "WriterParameter": [("file", "string", ""), ("folder", "string", ""), ("prefix", "string", ""),
+                        ("suffix", "string", ""), ("normalize", "bool", False), ("scale", "float", 1.0)],
+    "ResampleParameter": [("antialias", "bool", True), ("width", "uint32", None), ("height", "uint32", None),
+                          ("type", "ResampleType", 2), ("factor", "float", 1.0)],
+    "MeanParameter": [("operation", "MeanOperation", None), ("file", "string", None), ("value", "float", None),
+                      ("mean_scale", "float", 1.0), ("input_scale", "float", 1.0), ("output_scale", "float", 1.0)],
+    "CoeffScheduleParameter": [("half_life", "float", 1.0), ("initial_coeff", "float", 1.0),
+                               ("final_coeff", "float", 1.0)],
+    "FlowWarpParameter": [("fill_value", "FillParameter", 1)],
+    "LpqLossParameter": [("l2_prescale_by_channels", "bool", False), ("normalize_by_num_entries", "bool", False),
+                         ("p_epsilon", "float", 0.0), ("q_epsilon", "float", 1e-2),
+                         ("pq_episode_starts_at_iter", "uint32", None), ("p", "float", None), ("q", "float", None)],
+}
+# LayerParameter's fields that the fork adds to BVLC's, in its order (reshape_every_iter last, as printed there).
+FORK_LAYER_FIELDS = ["coeff_schedule_param", "augmentation_param", "correlation_param", "l1_loss_param", "writer_param",
+                     "reader_param", "mean_param", "resample_param", "downsample_param", "lpq_loss_param",
+                     "flow_warp_param", "accum_param", "black_augmentation_param", "reshape_every_iter"]
+
+
+def test_the_forks_messages_have_its_fields_types_and_defaults():
+    messages = {schema.name: schema for schema in _all_messages()}
+    for name, declared in FORK_DECLARATIONS.items():
+        schema = messages[name]
+        assert [(f.name, f.type_name) for f in schema.fields.values()] == [(n, t) for n, t, _ in declared], name
+        for field_name, _, default in declared:
+            if default is not None:
+                assert schema.fields[field_name].default == default, (name, field_name)
+    fields = list(cl.LAYER_PARAMETER.fields)
+    assert [f for f in fields if f in FORK_LAYER_FIELDS] == FORK_LAYER_FIELDS
+    assert cl.LAYER_PARAMETER.fields["black_augmentation_param"].message is cl.BLACK_AUGMENTATION_PARAMETER
+    assert cl.PARAM_READERS["black_augmentation_param"] == ("BlackAugmentation",)
+    assert "channel_norm_param" not in fields  # the fork's ChannelNorm reads no parameter message
+
+
+def test_the_forks_later_fields_read_from_text():
+    text = """
+layer { name: "b" type: "BlackAugmentation" bottom: "img0" bottom: "img1" top: "a0" top: "a1"
+  black_augmentation_param { black { rand_type: "bernoulli" prob: 0.1 } border { rand_type: "uniform" spread: 0.2 } } }
+layer { name: "r" type: "Resample" bottom: "a" top: "b" resample_param { factor: 0.5 type: LINEAR } }
+layer { name: "l" type: "L1Loss" bottom: "a" bottom: "b" top: "loss" l1_loss_param { l2_per_location: true
+  l2_prescale_by_channels: true } }
+"""
+    black, resample, l1 = _layers(text)
+    assert black.black_augmentation_param.black.rand_type == "bernoulli"
+    assert black.black_augmentation_param.black.prob == to_float32(0.1)
+    assert black.black_augmentation_param.border.spread == to_float32(0.2)
+    assert black.black_augmentation_param.border.apply_schedule is True
+    assert resample.resample_param.factor == 0.5 and resample.resample_param.antialias is True
+    assert l1.l1_loss_param.l2_prescale_by_channels is True
+
+
+@pytest.mark.parametrize("layer, written, reason", [
+    ('type: "Resample" bottom: "data" top: "out" resample_param { width: 4 height: 4 factor: 0.5 }', "factor",
+     "(Resample): resample_param.factor 0.5 is not implemented here (only the default 1 is)"),
+    ('type: "L1Loss" bottom: "data" top: "out" l1_loss_param { l2_per_location: true l2_prescale_by_channels: true }',
+     "l2_prescale_by_channels", "(L1Loss): l1_loss_param.l2_prescale_by_channels: true is not implemented here"),
+])
+def test_the_forks_fields_that_are_not_implemented_are_refused_where_written(layer, written, reason):
+    line = f'layer {{ name: "x" {layer} }}'
+    text = 'layer { name: "data" type: "Input" top: "data" input_param { shape { dim: 1 dim: 2 dim: 3 dim: 3 } } }\n'
+    with pytest.raises(LayerError) as info:
+        Net(text + line, "TEST")
+    assert str(info.value) == f"<string>:2:{line.index(written) + 1}: layer 'x' {reason}"
+    default = line.replace("factor: 0.5", "factor: 1").replace("by_channels: true", "by_channels: false")
+    assert Net(text + default, "TEST").layer_names == ["data", "x"]
 
 
 # ------------------------------------------------------------------------------------------------------------

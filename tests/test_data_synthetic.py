@@ -14,6 +14,7 @@ from msfnet_caffe.data import synthetic
 from msfnet_caffe.data.datasets import SyntheticStereo
 from msfnet_caffe.data.formats import DataError
 from msfnet_caffe.data.synthetic import Rectangle, Surface, Texture, generate, render, render_sample
+from msfnet_caffe.errors import UsageError
 from msfnet_caffe.ops import disparity_warp
 
 
@@ -153,3 +154,24 @@ def test_command_line(tmp_path):
     assert "wrote 2 TRAIN + 1 TEST pairs of 16x32" in done.stdout and "[3/3] 100%" in done.stderr
     assert len(SyntheticStereo(out, "TEST")) == 1
     assert synthetic.main(["--out", str(tmp_path / "set" / "frames_cleanpass"), "--train", "1"]) == 1
+
+
+@pytest.mark.parametrize("limit", [12.0, 40.0])
+def test_max_disparity_scales_the_same_scene_by_one_factor(limit):
+    scene = render_sample(3, "TRAIN", 5, 64, 256)
+    limited = render_sample(3, "TRAIN", 5, 64, 256, max_disparity=limit)
+    assert float(scene.disparity.max()) > limit  # the scene's own reach the limit...
+    assert float(limited.disparity.max()) <= limit  # ...which the limited one keeps
+    # One factor for every surface: the left view sees the same surfaces, each disparity scaled alike.
+    assert np.array_equal(limited.object_map, scene.object_map)
+    ratio = limited.disparity / scene.disparity
+    assert np.allclose(ratio, ratio.flat[0], rtol=1e-5)
+    assert np.array_equal(limited.left, scene.left)  # the left view does not depend on the disparities
+
+
+def test_max_disparity_leaves_a_scene_within_it_unchanged_and_must_be_positive(tmp_path):
+    scene = render_sample(3, "TRAIN", 5, 64, 256)
+    same = render_sample(3, "TRAIN", 5, 64, 256, max_disparity=1000.0)
+    assert np.array_equal(same.disparity, scene.disparity) and np.array_equal(same.right, scene.right)
+    with pytest.raises(UsageError, match="max_disparity must be positive, got 0"):
+        generate(tmp_path / "set", train=1, test=0, height=16, width=32, max_disparity=0)

@@ -4,6 +4,7 @@ progress bar and the results table, none of them mixed with another."""
 from __future__ import annotations
 
 import io
+import json
 import re
 import signal
 from types import SimpleNamespace
@@ -14,6 +15,7 @@ from test_evaluate import TerminalStream, render_terminal
 from test_infer import TINY_DEPLOY
 
 import msfnet_caffe.demo as demo
+from msfnet_caffe.data import SyntheticStereo
 from msfnet_caffe.data.synthetic import generate
 from msfnet_caffe.demo import TrainingProjection
 
@@ -64,6 +66,7 @@ layer { name: "image_right" type: "Input" top: "image_right" input_param { shape
 ''') + '''layer { name: "loss" type: "L1Loss" bottom: "disp" bottom: "disp_gt" top: "loss"
         l1_loss_param { normalize_by_num_entries: true } }
 '''
+TINY_DATA = {"train": 4, "test": 3, "height": 64, "width": 256, "seed": 0, "max_disparity": 40}
 TINY_SOLVER = '''net: "tiny_train.prototxt"
 type: "Adam"
 base_lr: 0.001
@@ -83,8 +86,8 @@ def fast_demo(tmp_path, monkeypatch):
     """The demo's files replaced by the tiny ones in a fresh folder, which becomes the current directory."""
     assert "StereoData" in TINY_TRAIN and "Input" not in TINY_TRAIN
     monkeypatch.chdir(tmp_path)  # the demo's paths are relative to the current directory, as Caffe's
-    # 256 columns: the demo's StereoSGBM searches 192 disparities.
-    generate(tmp_path / "data" / "synthetic", train=4, test=3, height=64, width=256, seed=0, workers=1)
+    monkeypatch.setattr(demo, "DATA_ARGUMENTS", TINY_DATA)
+    generate(tmp_path / "data" / "synthetic", **TINY_DATA, workers=1)
     (tmp_path / "tiny_train.prototxt").write_text(TINY_TRAIN)
     (tmp_path / "tiny_deploy.prototxt").write_text(TINY_DEPLOY)
     (tmp_path / "tiny_solver.prototxt").write_text(TINY_SOLVER)
@@ -106,8 +109,8 @@ def test_fast_demo_announces_projects_and_shows_the_evaluation_progress(fast_dem
     lines = stream.getvalue().splitlines()
     machine = next(line for line in lines if line.startswith("[demo] this machine: "))
     assert re.search(r", (AVX-512|AVX2|AVX|SSE4\.2|baseline) \(kernels: \w+\), .*float32 matmul \d+ GFLOP/s", machine)
-    assert any(line.startswith("[demo] the whole demo took about 6.5 min on an AVX-512 machine with a 295 GFLOP/s "
-                               "matmul and about 13 min on an AVX2 AMD EPYC with 125 GFLOP/s") for line in lines)
+    assert any(line.startswith("[demo] the whole demo takes about 9.5 min on an AVX2 AMD EPYC with a 125 GFLOP/s "
+                               "matmul; the time per iteration measured here") for line in lines)
     assert sum(bool(PROJECTION.match(line)) for line in lines) == 1, lines
     bars = [index for index, line in enumerate(lines) if BAR.match(line)]
     assert bars and lines[bars[-1]].startswith("[3/3] 100% ")
@@ -135,13 +138,14 @@ LAUNCHER = '''import sys
 import msfnet_caffe.demo as demo
 from msfnet_caffe.cli import main
 demo.SOLVER, demo.DEPLOY = "tiny_solver.prototxt", "tiny_deploy.prototxt"
+demo.DATA_ARGUMENTS = {data!r}
 sys.exit(main(["demo"]))
 '''
 
 
 def test_sigterm_during_the_demo_s_training_snapshots_and_ends_it(fast_demo):
     (fast_demo / "tiny_solver.prototxt").write_text(TINY_SOLVER.replace("max_iter: 9", "max_iter: 1000000"))
-    (fast_demo / "launch_demo.py").write_text(LAUNCHER)
+    (fast_demo / "launch_demo.py").write_text(LAUNCHER.format(data=TINY_DATA))
     with Command(["launch_demo"], cwd=fast_demo) as run:
         run.wait_for(r"^\[demo\] measured \d+\.\d\d s per iteration")
         run.process.send_signal(signal.SIGTERM)
@@ -152,3 +156,62 @@ def test_sigterm_during_the_demo_s_training_snapshots_and_ends_it(fast_demo):
     assert stop >= 6 and TABLE[0] not in output and "Traceback" not in output
     for suffix in ("caffemodel", "solverstate", "resume.json"):
         assert (fast_demo / "snapshots" / f"tiny_iter_{stop}.{suffix}").is_file()
+
+
+def test_a_set_made_with_other_arguments_is_regenerated_with_the_demo_s(fast_demo, monkeypatch):
+    stream = io.StringIO()
+    wanted = {**TINY_DATA, "max_disparity": 24, "test": 2}
+    monkeypatch.setattr(demo, "DATA_ARGUMENTS", wanted)
+    demo._ensure_data(stream)
+    said = stream.getvalue()
+    assert ("data/synthetic holds a synthetic set made with other arguments (test 3 (the demo's: 2), max_disparity "
+            "40 (the demo's: 24)): regenerating it") in said
+    manifest = json.loads((fast_demo / "data" / "synthetic" / "synthetic.json").read_text())
+    assert demo._data_arguments_of(manifest) == wanted
+    test_set = SyntheticStereo("data/synthetic", split="TEST", targets=("disparity",))
+    assert len(test_set) == 2
+    assert max(float(test_set[i]["disparity"].max()) for i in range(2)) <= 24
+    stream = io.StringIO()
+    demo._ensure_data(stream)  # now it is the demo's
+    assert stream.getvalue() == "[demo] using the synthetic set in data/synthetic\n"
+
+
+def test_learning_curve_evaluates_every_k_iterations_and_keeps_its_time_out_of_training(tmp_path):
+    clock, said, evaluated = FakeClock(), [], []
+
+    def evaluate(solver):
+        evaluated.append(solver.iter)
+        clock.now += 50.0  # an evaluation takes 50 s: not training time
+        return 10.0 / solver.iter, 100.0 / solver.iter
+
+    curve = demo.LearningCurve(2, evaluate, tmp_path / "curve.csv", said.append, clock=clock)
+    curve.record(0, 20.0, 100.0)
+    curve.start()
+    for iteration in range(1, 6):
+        clock.now += 3.0  # an iteration takes 3 s
+        curve(SimpleNamespace(iter=iteration))
+    assert evaluated == [2, 4]
+    assert curve.rows == [(0, 0.0, 20.0, 100.0), (2, 6.0, 5.0, 50.0), (4, 12.0, 2.5, 25.0)]
+    assert curve.training_seconds() == 15.0
+    assert said[1] == "held-out pairs at iteration 2: EPE 5.00 px, > 3 px 50.00 %"
+    assert (tmp_path / "curve.csv").read_text().splitlines() == [
+        "iteration,training_seconds,epe,bad3", "0,0.0,20.0,100.0", "2,6.0,5.0,50.0", "4,12.0,2.5,25.0"]
+    with pytest.raises(ValueError, match="every must be at least 1"):
+        demo.LearningCurve(0, evaluate, tmp_path / "x.csv", said.append)
+
+
+def test_fast_demo_with_a_learning_curve_writes_its_table_and_figure(fast_demo):
+    stream = io.StringIO()
+    results = demo.run_demo(pairs=2, stream=stream, progress=False, evaluate_every=3)
+    rows = (fast_demo / "snapshots" / "tiny_curve.csv").read_text().splitlines()
+    assert rows[0] == "iteration,training_seconds,epe,bad3"
+    assert [int(row.split(",")[0]) for row in rows[1:]] == [0, 3, 6, 9]
+    final = rows[-1].split(",")
+    # The curve's last point is the table's trained row: the same weights on the same pairs.
+    assert float(final[2]) == pytest.approx(results["MSFNet trained"]["epe"], rel=1e-6)
+    assert float(final[3]) == pytest.approx(results["MSFNet trained"]["bad3"], rel=1e-6)
+    first = rows[1].split(",")
+    assert float(first[2]) == pytest.approx(results["MSFNet untrained"]["epe"], rel=1e-6)
+    assert (fast_demo / "snapshots" / "tiny_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "[demo] learning curve (held-out EPE and > 3 px against iterations, StereoSGBM as lines) in " \
+           "snapshots/tiny_curve.png" in stream.getvalue()

@@ -1,6 +1,8 @@
 """ReLU: Caffe golden cases, the gradient at exactly 0, errors, gradient checks."""
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 from golden import golden_tests
@@ -61,3 +63,67 @@ def test_caffe_gradient_checker(slope):
     result = check_gradient_eltwise(layer_text("ReLU", body=f"  relu_param {{ negative_slope: {slope} }}\n"),
                                           1e-2, 1e-3, 1701, kink=0.0, kink_range=0.01)
     assert result.num_checked > 0
+
+
+SPECIAL = [-2.0, -1e-40, -0.0, 0.0, 1e-40, 3.0, float("nan"), float("inf"), -float("inf")]
+
+
+def caffe_relu(x: torch.Tensor, slope: float) -> torch.Tensor:
+    """relu_layer.cpp's Forward_cpu, element by element: std::max(x, 0) + slope * std::min(x, 0) (std::max(a, b)
+    is a < b ? b : a, std::min(a, b) is b < a ? b : a)."""
+    zero = torch.zeros((), dtype=x.dtype)
+    s = torch.tensor(slope, dtype=x.dtype)
+    return torch.stack([(zero if v < 0 else v) + s * (zero if 0 < v else v) for v in x])
+
+
+def caffe_relu_backward(x: torch.Tensor, top_diff: torch.Tensor, slope: float) -> torch.Tensor:
+    """relu_layer.cpp's Backward_cpu: top_diff * ((x > 0) + slope * (x <= 0))."""
+    s = torch.tensor(slope, dtype=x.dtype)
+    return top_diff * ((x > 0).to(x.dtype) + s * (x <= 0).to(x.dtype))
+
+
+def same_bits(a: torch.Tensor, b: torch.Tensor) -> list[bool]:
+    """Per element: equal with the same sign (signed zeros told apart), or both NaN."""
+    return [(math.isnan(p) and math.isnan(q)) or (p == q and math.copysign(1, p) == math.copysign(1, q))
+            for p, q in zip(a.tolist(), b.tolist())]
+
+
+# A negative slope runs in place only without autograd (test_in_place_only_when_the_net_asks checks it): its
+# in-place form with autograd is not a case.
+@pytest.mark.parametrize(("slope", "in_place"), [(0.0, False), (0.0, True), (0.1, False), (0.1, True),
+                                                 (-0.5, False)])
+def test_caffe_rule_at_zero_signed_zero_nan_and_infinities(slope, in_place):
+    layer, _ = make(layer_text("ReLU", body=f"  relu_param {{ negative_slope: {slope} }}\n"), (len(SPECIAL),))
+    s = layer.params.negative_slope
+    assert layer.can_compute_in_place(autograd=True) == (slope >= 0)
+    x = torch.tensor(SPECIAL)
+    top_diff = torch.tensor([1.0, -1.0, 2.0, -3.0, 4.0, 5.0, 6.0, 7.0, -8.0])
+    leaf = x.clone().requires_grad_()
+    bottom = leaf * 1  # a non-leaf the layer may overwrite
+    layer.overwrite_bottom = in_place
+    try:
+        (y,) = layer(bottom)
+    finally:
+        layer.overwrite_bottom = False
+    assert (y.data_ptr() == bottom.data_ptr()) == in_place
+    y.backward(top_diff)
+    forward, backward = caffe_relu(x, s), caffe_relu_backward(x, top_diff, s)
+    # Caffe's forward exactly, except the sign of zero where x < 0 and slope is 0 (x * 0 = -0.0; Caffe's
+    # 0 + 0 * x = +0.0) and where x = +0 and slope < 0 (+0 * slope = -0.0).
+    sign_of_zero_only = {0: slope == 0.0, 1: slope == 0.0, 3: slope < 0, 8: False}
+    for i, same in enumerate(same_bits(y.detach(), forward)):
+        assert same or (sign_of_zero_only.get(i) and y[i] == forward[i]), (i, y[i], forward[i])
+    # Caffe's gradient exactly, except at NaN with a non-zero slope (grad * slope; Caffe's grad * 0).
+    for i, same in enumerate(same_bits(leaf.grad, backward)):
+        assert same or (math.isnan(SPECIAL[i]) and slope != 0.0), (i, leaf.grad[i], backward[i])
+
+
+def test_in_place_only_when_the_net_asks():
+    layer, _ = make(layer_text("ReLU", bottoms=("x",), tops=("x",)), (2, 3))
+    x = torch.randn(2, 3)
+    (y,) = layer(x)
+    assert y.data_ptr() != x.data_ptr() and (x < 0).any()  # a direct call leaves its argument alone
+    negative, _ = make(layer_text("ReLU", body="  relu_param { negative_slope: -0.1 }\n"), (2, 3))
+    assert layer.can_compute_in_place(True) and layer.can_compute_in_place(False)
+    # In place, the backward reads the top, whose sign tells x > 0 only for a slope >= 0.
+    assert not negative.can_compute_in_place(True) and negative.can_compute_in_place(False)

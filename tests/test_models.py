@@ -338,7 +338,7 @@ def data_tree(tmp_path_factory):
     ("msfnet_train.prototxt", (384, 768), (512, 960)), ("dispnetc_train.prototxt", (384, 768), (512, 960)),
     ("msfnet_no_guidance_train.prototxt", (384, 768), (512, 960)),
     ("msfnet_train_kitti.prototxt", (320, 768), (320, 1216)),
-    ("msfnet_train_synthetic.prototxt", (128, 256), (256, 512))])
+    ("msfnet_train_synthetic.prototxt", (128, 128), (128, 256))])
 def test_training_files_read_their_data(file_name, crop, test_crop, data_tree, monkeypatch):
     monkeypatch.chdir(data_tree)  # the files' paths are relative to the current directory, as Caffe's
     train = Net(PROTOTXT / file_name, "TRAIN", seed=5)

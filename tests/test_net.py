@@ -185,3 +185,106 @@ def test_history_is_kept_only_when_asked_and_changes_no_gradient():
         grads.append([feeds[name].grad for name in sorted(feeds)] + [p.grad for p in net.parameters()])
     for a, b in zip(*grads):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("case", LAYER_CASES, ids=[c.name for c in LAYER_CASES])
+def test_golden_case_with_in_place_layers(case):
+    # The default Net (no history): in-place layers write over their bottoms where the Net allows it; every
+    # final blob, the feeds' gradients and the parameter gradients still match real Caffe's.
+    net = Net(case.net, "TEST")
+    load_weights(net, case)
+    z = case.arrays
+    feeds = {name: torch.tensor(z[f"input/{name}"], requires_grad=True) for name in net.fed_blobs}
+    outputs = net(**feeds)
+    split_blobs = set(case.meta["internal_split_blobs"])
+    for name in case.meta["blob_shapes"]:
+        if name not in split_blobs:
+            torch.testing.assert_close(net.blobs[name].detach(), torch.from_numpy(z[f"blob/{name}"]),
+                                       **case.tolerance("forward"), msg=lambda m, name=name: f"blob '{name}': {m}")
+    objective = sum((outputs[name] * torch.from_numpy(z[f"top_diff/{name}"])).sum() for name in outputs)
+    objective.backward()
+    for name, value in feeds.items():
+        got = torch.zeros_like(value) if value.grad is None else value.grad
+        torch.testing.assert_close(got, torch.from_numpy(z[f"diff/{name}"]), **case.tolerance("backward"))
+    for layer, blobs in net.params.items():
+        for i, blob in enumerate(blobs):
+            expected = torch.from_numpy(z[f"param_diff/{layer}/{i}"])
+            got = torch.zeros_like(expected) if blob.grad is None else blob.grad
+            torch.testing.assert_close(got, expected, **case.tolerance("param_diff"))
+
+
+IN_PLACE_NET = """
+layer { name: "data" type: "Input" top: "data" input_param { shape { dim: 2 dim: 3 dim: 6 dim: 6 } } }
+layer { name: "scale" type: "Power" bottom: "data" top: "data" power_param { scale: 0.5 } }
+layer { name: "conv" type: "Convolution" bottom: "data" top: "conv"
+        convolution_param { num_output: 4 kernel_size: 3 pad: 1 weight_filler { type: "gaussian" std: 0.3 } } }
+layer { name: "relu" type: "ReLU" bottom: "conv" top: "conv" }
+layer { name: "relu2" type: "ReLU" bottom: "conv" top: "conv" relu_param { negative_slope: 0.5 } }
+layer { name: "conv2" type: "Convolution" bottom: "conv" top: "conv2"
+        convolution_param { num_output: 4 kernel_size: 1 weight_filler { type: "gaussian" std: 0.3 } } }
+layer { name: "cat" type: "Concat" bottom: "conv2" bottom: "conv" top: "cat" }
+layer { name: "relu3" type: "ReLU" bottom: "conv2" top: "conv2" }
+layer { name: "leaky" type: "ReLU" bottom: "cat" top: "cat" relu_param { negative_slope: -0.5 } }
+"""
+
+
+def _run(net: Net, data: torch.Tensor, grad: bool):
+    """The outputs (detached copies), and with ``grad`` the gradients of data and of every parameter."""
+    data = data.clone().requires_grad_(grad)
+    context = torch.enable_grad() if grad else torch.no_grad()
+    with context:
+        outputs = net(data=data)
+        values = {name: value.detach().clone() for name, value in outputs.items()}
+        if not grad:
+            return values, []
+        net.zero_grad(set_to_none=True)
+        sum((value * (1 + torch.arange(value.numel()).reshape(value.shape) % 3)).sum()
+            for value in outputs.values()).backward()
+        return values, [data.grad] + [p.grad for p in net.parameters()]
+
+
+def test_in_place_plan_follows_caffe_tops_and_autograd_safety():
+    net = Net(IN_PLACE_NET, "TEST", seed=3)
+    modes = {net.layer_names[i]: m for i, m in net._in_place_modes.items()}  # the Net's plan, read directly
+    # Not planned: scale (its bottom is fed: the caller's tensor), relu3 (its value was read by cat before).
+    # relu over the convolution's own top: always; relu2 over relu's top: without autograd only (an in-place
+    # ReLU's backward reads its top); leaky over cat's top: without autograd only (slope < 0).
+    assert modes == {"relu": (True, True), "relu2": (True, False), "leaky": (True, False)}
+
+
+@pytest.mark.parametrize("grad", [False, True])
+def test_in_place_layers_change_no_value_or_gradient(grad):
+    data = torch.randn(2, 3, 6, 6, generator=torch.Generator().manual_seed(0))
+    results = []
+    for in_place in (True, False):
+        net = Net(IN_PLACE_NET, "TEST", seed=3, in_place=in_place)
+        results.append(_run(net, data, grad))
+    (values, grads), (reference_values, reference_grads) = results
+    assert values.keys() == reference_values.keys()
+    for name in values:
+        torch.testing.assert_close(values[name], reference_values[name], rtol=0, atol=0)
+    for a, b in zip(grads, reference_grads):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_in_place_writes_over_the_producers_tensor_but_never_a_feed():
+    net = Net(IN_PLACE_NET, "TEST", seed=3)
+    data = torch.randn(2, 3, 6, 6)
+    original = data.clone()
+    seen = {}
+    conv = net.layer("conv")
+    handle = conv.register_forward_hook(lambda module, bottoms, tops: seen.setdefault("conv", tops[0]))
+    with torch.no_grad():
+        net(data=data)
+    handle.remove()
+    torch.testing.assert_close(data, original, rtol=0, atol=0)  # Power (in place on a feed) made a new tensor
+    assert net.blobs["conv"].data_ptr() == seen["conv"].data_ptr()  # the ReLUs wrote over the convolution's top
+    assert not any(layer.overwrite_bottom for layer in net.layers)  # set only around the Net's own calls
+    for option in ({"in_place": False}, {"keep_history": True}):
+        seen.clear()
+        other = Net(IN_PLACE_NET, "TEST", seed=3, **option)
+        handle = other.layer("conv").register_forward_hook(lambda module, bottoms, tops: seen.setdefault("c", tops[0]))
+        with torch.no_grad():
+            other(data=data)
+        handle.remove()
+        assert other.blobs["conv"].data_ptr() != seen["c"].data_ptr()

@@ -20,16 +20,18 @@ Rendering (point sampling at pixel centres, no anti-aliasing):
 
 So the right image warped by the ground truth (``disparity_warp``) reproduces the left image at every
 non-occluded pixel up to linear interpolation of the band-limited texture (≤ 0.12 cycles/px) and 8-bit
-rounding. Disparities scale with the width: background 1 %-6 % of W, objects up to 28 % of W.
+rounding. Disparities scale with the width: background 1 %-6 % of W, objects up to 28 % of W (31 % with their
+slant). ``max_disparity`` scales a scene's disparities (every surface's a, b and c, by one factor) so that none
+in the frame exceeds it: the same shapes, textures and depth order with a smaller baseline.
 
 Files (``ID = TRAIN/A/<NNNN>/<FFFF>``, sample i in sequence i // 10, frame i % 10): ``frames_cleanpass/<split>/
 A/NNNN/{left,right}/FFFF.png``, ``disparity/<split>/A/NNNN/left/FFFF.pfm``, ``occlusion/.../left/FFFF.png``
 (uint8, 255 occluded), ``object_map/.../left/FFFF.png`` (uint8, 0 background, k the k-th object), and
 ``synthetic.json`` (the generator's arguments), written last. Sample i of a split depends only on (seed, split,
-i), not on how many samples are generated.
+max_disparity, i), not on how many samples are generated.
 
 ``msfnet-caffe synthetic --out DIR [--train 200] [--test 40] [--height 256] [--width 512] [--seed 0]
-[--workers N]`` (also ``python -m msfnet_caffe.data.synthetic ...``).
+[--max-disparity D] [--workers N]`` (also ``python -m msfnet_caffe.data.synthetic ...``).
 """
 from __future__ import annotations
 
@@ -52,7 +54,7 @@ from .formats import write_image, write_label_png, write_pfm
 __all__ = ["DEFAULTS", "RenderedPair", "Surface", "Texture", "generate", "main", "random_scene", "render",
            "render_sample", "sample_id"]
 
-DEFAULTS = {"train": 200, "test": 40, "height": 256, "width": 512, "seed": 0}
+DEFAULTS = {"train": 200, "test": 40, "height": 256, "width": 512, "seed": 0, "max_disparity": None}
 MANIFEST = "synthetic.json"
 FORMAT = 1
 _SUBFOLDERS = ("frames_cleanpass", "disparity", "occlusion", "object_map")
@@ -229,8 +231,10 @@ class Surface:
         return (x_view + shift * (self.b * y + self.c)) / (1 - shift * self.a)
 
 
-def random_scene(rng: np.random.Generator, height: int, width: int) -> list[Surface]:
-    """A slanted background plane and 3 to 8 foreground objects of random shapes, slants and textures."""
+def random_scene(rng: np.random.Generator, height: int, width: int,
+                 max_disparity: float | None = None) -> list[Surface]:
+    """A slanted background plane and 3 to 8 foreground objects of random shapes, slants and textures; with
+    ``max_disparity``, every surface's disparity scaled by one factor so that none exceeds it in the frame."""
     a = rng.uniform(-0.03, 0.03)  # the background changes by a·W across the image...
     b = rng.uniform(-0.02, 0.06) * width / height  # ...and by b·H down it
     c = rng.uniform(0.01, 0.06) * width - a * width / 2 - b * height / 2
@@ -249,7 +253,28 @@ def random_scene(rng: np.random.Generator, height: int, width: int) -> list[Surf
         lowest = min(ka * (cx + sx * size) + kb * (cy + sy * size) + kc for sx in (-1, 1) for sy in (-1, 1))
         kc += max(0.0, 0.01 * width - lowest)
         surfaces.append(Surface(ka, kb, kc, shape, _random_texture(rng, width)))
+    if max_disparity is not None:
+        surfaces = _limit_disparity(surfaces, height, width, max_disparity)
     return surfaces
+
+
+def _limit_disparity(surfaces: list[Surface], height: int, width: int, limit: float) -> list[Surface]:
+    """The scene with every surface's (a, b, c) multiplied by min(1, limit / the scene's largest disparity),
+    bounded over the frame (the background) or over the part of each object's bounding square in the frame:
+    one factor for all, so the depth order, the shapes and hence the occlusions stay those of the scene; an
+    affine disparity's maximum over a box lies at one of its corners."""
+    def largest(surface: Surface) -> float:
+        x0, x1, y0, y1 = 0.0, width - 1.0, 0.0, height - 1.0
+        if surface.shape is not None:
+            shape = surface.shape
+            x0, x1 = max(x0, shape.cx - shape.radius), min(x1, shape.cx + shape.radius)
+            y0, y1 = max(y0, shape.cy - shape.radius), min(y1, shape.cy + shape.radius)
+            if x0 > x1 or y0 > y1:
+                return 0.0  # outside the frame: never seen in the left view
+        return max(surface.disparity(x, y) for x in (x0, x1) for y in (y0, y1))
+
+    scale = min(1.0, limit / max(largest(surface) for surface in surfaces))
+    return [Surface(s.a * scale, s.b * scale, s.c * scale, s.shape, s.texture) for s in surfaces]
 
 
 # --- rendering ---------------------------------------------------------------------------------------------
@@ -332,10 +357,12 @@ def render(surfaces: Sequence[Surface], height: int, width: int) -> RenderedPair
                         object_map=left_which.astype(np.uint8), right_surface=right_which, right_left_x=right_x)
 
 
-def render_sample(seed: int, split: str, index: int, height: int, width: int) -> RenderedPair:
-    """Sample ``index`` of ``split`` (TRAIN or TEST) of the synthetic set of seed ``seed``."""
+def render_sample(seed: int, split: str, index: int, height: int, width: int,
+                  max_disparity: float | None = None) -> RenderedPair:
+    """Sample ``index`` of ``split`` (TRAIN or TEST) of the synthetic set of seed ``seed`` (disparities at most
+    ``max_disparity`` if given: the same scene, its disparities scaled down)."""
     rng = np.random.default_rng(np.random.SeedSequence([_TAG, seed, _SPLIT_CODES[split], index]))
-    return render(random_scene(rng, height, width), height, width)
+    return render(random_scene(rng, height, width, max_disparity), height, width)
 
 
 # --- the data set on disk ----------------------------------------------------------------------------------
@@ -345,9 +372,9 @@ def sample_id(split: str, index: int) -> str:
     return f"{split}/A/{index // 10:04d}/{index % 10:04d}"
 
 
-def _write_sample(task: tuple[str, str, int, int, int, int]) -> dict:
-    root, split, index, seed, height, width = task
-    pair = render_sample(seed, split, index, height, width)
+def _write_sample(task: tuple[str, str, int, int, int, int, float | None]) -> dict:
+    root, split, index, seed, height, width, max_disparity = task
+    pair = render_sample(seed, split, index, height, width, max_disparity)
     _, letter, sequence, frame = sample_id(split, index).split("/")
     tail = Path(split, letter, sequence)
     root = Path(root)
@@ -362,9 +389,11 @@ def _write_sample(task: tuple[str, str, int, int, int, int]) -> dict:
 
 def generate(out: str | os.PathLike, train: int = DEFAULTS["train"], test: int = DEFAULTS["test"],
              height: int = DEFAULTS["height"], width: int = DEFAULTS["width"], seed: int = DEFAULTS["seed"],
-             workers: int | None = None, progress: Callable[[int, int], None] | None = None) -> dict:
+             workers: int | None = None, progress: Callable[[int, int], None] | None = None,
+             max_disparity: float | None = DEFAULTS["max_disparity"]) -> dict:
     """Writes the synthetic set to ``out`` (see the module docstring) and returns its manifest, with the
-    disparity range and mean occluded fraction over all samples under ``"stats"``.
+    disparity range and mean occluded fraction over all samples under ``"stats"``. ``max_disparity`` (pixels)
+    scales each scene's disparities down so that none exceeds it (None: the scene's own, up to ~31 % of W).
 
     ``out`` must be missing, empty, or a previous synthetic set (which is replaced). ``workers`` processes render
     in parallel (default: the CPUs this process may use); ``progress(done, total)`` is called as samples are
@@ -374,6 +403,8 @@ def generate(out: str | os.PathLike, train: int = DEFAULTS["train"], test: int =
         raise UsageError(f"generate: need train, test >= 0 and at least one sample, got {train}, {test}")
     if height < 8 or width < 16:
         raise UsageError(f"generate: frames of at least 8x16 (HxW), got {height}x{width}")
+    if max_disparity is not None and not max_disparity > 0:
+        raise UsageError(f"generate: max_disparity must be positive, got {max_disparity}")
     out = Path(out)
     if out.exists():
         if not out.is_dir():
@@ -386,7 +417,7 @@ def generate(out: str | os.PathLike, train: int = DEFAULTS["train"], test: int =
             raise UsageError(f"{out}: not empty and not a synthetic stereo set (no {MANIFEST}); refusing to write "
                              f"into it")
     out.mkdir(parents=True, exist_ok=True)
-    tasks = [(str(out), split, i, seed, height, width)
+    tasks = [(str(out), split, i, seed, height, width, max_disparity)
              for split, count in (("TRAIN", train), ("TEST", test)) for i in range(count)]
     workers = workers or len(os.sched_getaffinity(0))
     stats = []
@@ -397,7 +428,7 @@ def generate(out: str | os.PathLike, train: int = DEFAULTS["train"], test: int =
         if progress is not None:
             progress(done, len(tasks))
     manifest = {"generator": "msfnet_caffe.data.synthetic", "format": FORMAT, "seed": seed, "height": height,
-                "width": width, "splits": {"TRAIN": train, "TEST": test}}
+                "width": width, "max_disparity": max_disparity, "splits": {"TRAIN": train, "TEST": test}}
     write_atomically(out / MANIFEST, (json.dumps(manifest, indent=2) + "\n").encode(), parents=True)
     manifest["stats"] = {"disparity_min": min(s["min"] for s in stats),
                          "disparity_max": max(s["max"] for s in stats),

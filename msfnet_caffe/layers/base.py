@@ -44,7 +44,8 @@ from . import fillers
 
 Shape = tuple[int, ...]
 
-__all__ = ["ElementwiseLayer", "Layer", "LayerError", "LayerSpec", "Shape", "canonical_axis", "count", "shape_str"]
+__all__ = ["ElementwiseLayer", "Layer", "LayerError", "LayerSpec", "Shape", "canonical_axis", "count", "layer_subject",
+           "shape_str"]
 
 
 def count(shape: Sequence[int]) -> int:
@@ -71,12 +72,25 @@ def shape_str(shape: Sequence[int]) -> str:
     return " ".join(str(d) for d in shape) + f" ({count(shape)})"
 
 
-class LayerError(LocatedError, ValueError):
-    """A layer that cannot be built or set up; the message starts with ``file:line:column: layer 'name' (Type)``."""
+def layer_subject(layer_name: str, layer_type: str, layer_index: int | None = None) -> str:
+    """How messages name a layer: ``layer 'conv1' (Convolution)``; a layer without a name (Caffe accepts one) by
+    its index in the net, ``layer #7 (Silence)``, or ``layer without a name (Silence)`` when it has none yet."""
+    if layer_name:
+        return f"layer '{layer_name}' ({layer_type})"
+    if layer_index is not None:
+        return f"layer #{layer_index} ({layer_type})"
+    return f"layer without a name ({layer_type})"
 
-    def __init__(self, location: Location, layer_name: str, layer_type: str, message: str):
-        super().__init__(location, message, subject=f"layer '{layer_name}' ({layer_type})")
+
+class LayerError(LocatedError, ValueError):
+    """A layer that cannot be built or set up; the message starts with ``file:line:column: layer 'name' (Type)``
+    (``layer #index (Type)`` for a layer without a name, see :func:`layer_subject`)."""
+
+    def __init__(self, location: Location, layer_name: str, layer_type: str, message: str, *,
+                 layer_index: int | None = None):
+        super().__init__(location, message, subject=layer_subject(layer_name, layer_type, layer_index))
         self.layer_name = layer_name
+        self.layer_index = layer_index
 
 
 @dataclass(frozen=True)
@@ -85,7 +99,8 @@ class LayerSpec:
 
     ``layer`` is the whole LayerParameter; ``params`` the layer type's own ``xxx_param`` (its defaults when the
     prototxt leaves it out; None for a type without parameters); ``phase`` the phase the layer runs in (the
-    net's, as Caffe sets it).
+    net's, as Caffe sets it). ``name`` is Caffe's name, ``""`` for a layer written without one; ``index`` the
+    layer's index in its net (None outside a net), which names such a layer in messages.
     """
 
     name: str
@@ -96,10 +111,16 @@ class LayerSpec:
     params: Params | None
     location: Location
     phase: Phase = Phase.TRAIN
+    index: int | None = None
+
+    @property
+    def subject(self) -> str:
+        """How messages name this layer (:func:`layer_subject`)."""
+        return layer_subject(self.name, self.type, self.index)
 
     def error(self, message: str, location: Location | None = None) -> LayerError:
         """A LayerError for this layer, located at ``location`` (default: the layer's own)."""
-        return LayerError(location or self.location, self.name, self.type, message)
+        return LayerError(location or self.location, self.name, self.type, message, layer_index=self.index)
 
 
 class Layer(nn.Module):
@@ -133,6 +154,10 @@ class Layer(nn.Module):
         # Random source of forward-time randomness (Dropout's mask, DummyData's fillers); the Net sets it to its
         # seeded generator, None means torch's global one.
         self.generator: torch.Generator | None = None
+        # Caffe's top[0] == bottom[0]: set by the Net around one call, when it lets that call write top 0 over
+        # bottom 0's tensor (see can_compute_in_place); never set otherwise, so a direct call leaves its
+        # arguments alone.
+        self.overwrite_bottom = False
 
     @property
     def params(self) -> Params | None:
@@ -193,6 +218,22 @@ class Layer(nn.Module):
     def forward(self, *bottoms: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """The tops for these bottoms, as a tuple in the order of the prototxt's tops."""
         raise NotImplementedError(f"{type(self).__name__} does not define forward")
+
+    # --- in-place computation (the Net's choice) -----------------------------------------------------------------
+
+    def can_compute_in_place(self, autograd: bool) -> bool:
+        """Whether this layer, with its parameters, can write top 0 over bottom 0 when the Net sets
+        ``overwrite_bottom`` for a call (its forward then returns bottom 0's tensor, changed), with autograd
+        recording the call when ``autograd``. Default: no. The Net asks only for a top named as its bottom (Caffe's
+        in-place layers), and only runs it so when :meth:`may_overwrite_top` of the bottom's producer allows it."""
+        return False
+
+    def may_overwrite_top(self, index: int, autograd: bool) -> bool:
+        """Whether a later in-place layer may write over top ``index`` of this layer's forward: the top is a
+        tensor of its own, shared with no bottom, parameter, other top or fed blob, and, when ``autograd``, no
+        backward formula of this layer reads it. Default: no (a view, a pass-through, or a top its backward
+        needs)."""
+        return False
 
     # --- what the tools ask a layer ---------------------------------------------------------------------------
 

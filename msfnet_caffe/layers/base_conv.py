@@ -165,6 +165,11 @@ class BaseConvolutionLayer(Layer):
         raise NotImplementedError
 
     def forward(self, *bottoms: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        if self.channel_axis == 1:
+            # One batch axis, torch's own layout: no reshape, so each top is the convolution's own tensor rather
+            # than a view of it (an in-place ReLU on a view would make autograd copy its gradient through
+            # CopySlices).
+            return tuple(self._convolve(x) for x in bottoms)
         tops = []
         for x in bottoms:
             batch = x.shape[:self.channel_axis]
@@ -172,6 +177,10 @@ class BaseConvolutionLayer(Layer):
             y = self._convolve(x.reshape((math.prod(batch),) + channels_and_spatial))
             tops.append(y.reshape(batch + y.shape[1:]))
         return tuple(tops)
+
+    def may_overwrite_top(self, index: int, autograd: bool) -> bool:
+        # Each top is a new tensor; the backward reads the bottom and the weights, never the top.
+        return True
 
     def flops(self, bottom_shapes: Sequence[Shape], top_shapes: Sequence[Shape]) -> int:
         """2 · (weight's dim 1) · prod(kernel) per element of the convolution's output, which is the tops of a

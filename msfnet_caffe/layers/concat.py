@@ -52,6 +52,10 @@ class ConcatLayer(Layer):
             top[axis] += shape[axis]
         return [tuple(top)]
 
+    def may_overwrite_top(self, index: int, autograd: bool) -> bool:
+        # torch.cat's result is a new tensor its backward does not read; a single bottom's top is its view.
+        return len(self.spec.bottoms) > 1
+
     def forward(self, *bottoms: torch.Tensor) -> tuple[torch.Tensor]:
         if len(bottoms) == 1:
             return (bottoms[0].view_as(bottoms[0]),)

@@ -106,6 +106,11 @@ class Correlation1DLayer(Layer):
             raise self.error(str(error)) from None
         return [tuple(g.output_shape)]
 
+    def may_overwrite_top(self, index: int, autograd: bool) -> bool:
+        # The operator's result is a new tensor (a custom operator's outputs never alias its inputs), and its
+        # backward reads f1 and f2 only.
+        return True
+
     def forward(self, f1: torch.Tensor, f2: torch.Tensor) -> tuple[torch.Tensor]:
         try:
             out = correlation1d_with(f1, f2, self._op_params())

@@ -75,6 +75,14 @@ class EltwiseLayer(ElementwiseLayer):
                                  f"'{self.spec.bottoms[0]}' is {shape_str(first)}")
         return [first]
 
+    def may_overwrite_top(self, index: int, autograd: bool) -> bool:
+        # A new tensor except for one bottom passed through as a view (see forward); of the backward formulas
+        # only the unstable PROD's reads the top.
+        p = self.params
+        if len(self.spec.bottoms) == 1:
+            return p.operation == EltwiseOp.SUM and bool(p.coeff) and p.coeff[0] != 1.0
+        return not (autograd and p.operation == EltwiseOp.PROD and not p.stable_prod_grad)
+
     def forward(self, *bottoms: torch.Tensor) -> tuple[torch.Tensor]:
         p = self.params
         op = p.operation

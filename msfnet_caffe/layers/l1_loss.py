@@ -7,8 +7,9 @@ L1LossParameter as read here (the fork's caffe.proto)::
     optional float epsilon = 4 [default = 1e-2];   // smoothing of the per-location L2 norm near 0
     optional float plateau = 3001 [default = 0];   // errors below it give no loss and no gradient
 
-The fork also declares ``l2_prescale_by_channels`` (old style); it is not read here (setting it is a
-SchemaError), nor is LayerParameter's ``loss_param``.
+The fork also declares ``l2_prescale_by_channels`` (old style: with ``l2_per_location`` the channel sum of
+squares is divided by the channel count); it reads, and is refused at set-up when true (not implemented here).
+LayerParameter's ``loss_param`` is not read.
 """
 from __future__ import annotations
 
@@ -95,6 +96,11 @@ class L1LossLayer(Layer):
     max_bottoms = 2
     exact_tops = 1
     is_loss = True
+
+    def layer_setup(self, bottom_shapes: list[Shape], generator: torch.Generator | None) -> None:
+        if self.params.l2_prescale_by_channels:
+            raise self.error("l1_loss_param.l2_prescale_by_channels: true is not implemented here",
+                             self.param_location("l2_prescale_by_channels"))
 
     def top_shapes(self, bottom_shapes: list[Shape]) -> list[Shape]:
         shapes = [tuple(s) for s in bottom_shapes]

@@ -34,3 +34,9 @@ class NeuronLayer(ElementwiseLayer):
 
     def top_shapes(self, bottom_shapes: list[Shape]) -> list[Shape]:
         return [tuple(bottom_shapes[0])]
+
+    def may_overwrite_top(self, index: int, autograd: bool) -> bool:
+        # Every neuron layer's top is a new tensor, or, computed in place, the bottom's tensor that the Net
+        # handed over as overwritable. Some backward formulas read the top (Sigmoid's, TanH's, Power's, an
+        # in-place ReLU's), so with autograd: no.
+        return not autograd

@@ -67,13 +67,14 @@ def registered_class(type_name: str) -> type[Layer] | None:
     return _LAYERS.get(type_name)
 
 
-def layer_class(type_name: str, layer_name: str, location: Location) -> type[Layer]:
+def layer_class(type_name: str, layer_name: str, location: Location, layer_index: int | None = None) -> type[Layer]:
     """The class registered for ``type_name``; a LayerError listing the known types otherwise."""
     try:
         return _LAYERS[type_name]
     except KeyError:
         raise LayerError(location, layer_name, type_name,
-                         f"unknown layer type '{type_name}' (known types: {', '.join(registered_types())})") from None
+                         f"unknown layer type '{type_name}' (known types: {', '.join(registered_types())})",
+                         layer_index=layer_index) from None
 
 
 def layer_parameter_schema() -> MessageSchema:
@@ -120,35 +121,36 @@ def build_layer(message: Message) -> Layer:
     return create_layer(layer_parameter_schema().read(message))
 
 
-def create_layer(layer: Params, phase: Phase | None = None) -> Layer:
+def create_layer(layer: Params, phase: Phase | None = None, index: int | None = None) -> Layer:
     """Instantiates the class of a LayerParameter already read through :func:`layer_parameter_schema`.
 
-    ``phase`` is the net's phase, which Caffe gives every layer (default: the LayerParameter's own).
+    ``phase`` is the net's phase, which Caffe gives every layer (default: the LayerParameter's own); ``index``
+    the layer's index in its net (what names a layer without a name in messages). A layer may have no name, as
+    in Caffe (whose Net::Init never asks for one): its name is ``""``.
 
     Errors: LayerError for a type Caffe or the fork defines but this project does not implement, an unknown
-    type, a missing name or type, or another type's ``xxx_param`` set on this layer.
+    type, a missing type, or another type's ``xxx_param`` set on this layer.
     """
     location = layer.location
     name = layer.name
     if not layer.is_set("type"):
-        raise LayerError(location, name or "?", "?", "has no type")
-    if not name:
-        raise LayerError(location, "?", layer.type, "has no name")
+        raise LayerError(location, name, "?", "has no type", layer_index=index)
     if layer.type not in _LAYERS and (definer := _defined_by(layer.type)) is not None:
         raise LayerError(location, name, layer.type,
-                         f"the layer type {layer.type} is defined by {definer} but not implemented here")
-    cls = layer_class(layer.type, name, location)
+                         f"the layer type {layer.type} is defined by {definer} but not implemented here",
+                         layer_index=index)
+    cls = layer_class(layer.type, name, location, index)
     own = _read_fields(cls)
     param_fields = set(layer_parameter_messages()) | {read for c in _LAYERS.values() for read in _read_fields(c)}
     for param_field in sorted(param_fields):
         if param_field not in own and layer.is_set(param_field):
             raise LayerError(layer.location_of(param_field), name, layer.type,
                              f"sets {param_field}, which {layer.type} does not read "
-                             f"(read by {', '.join(_readers(param_field))})")
+                             f"(read by {', '.join(_readers(param_field))})", layer_index=index)
     params = None
     if cls.param_field is not None:
         params = layer[cls.param_field] if layer.is_set(cls.param_field) else cls.param_schema.defaults()
     spec = LayerSpec(name=name, type=layer.type, bottoms=tuple(layer.bottom), tops=tuple(layer.top), layer=layer,
-                     params=params, location=location, phase=layer.phase if phase is None else phase)
+                     params=params, location=location, phase=layer.phase if phase is None else phase, index=index)
     return cls(spec)
 

@@ -1,10 +1,10 @@
-"""msfnet-caffe's custom operators: Correlation1D and the disparity warp.
+"""msfnet-caffe's custom operators: Correlation1D, the disparity warp and the solver's fused update.
 
 Importing this package loads the C++ operator library (``_library``) and then
 registers, from Python, what PyTorch expects there: fake kernels, autograd
 formulas and the pure-PyTorch references as CUDA kernels.
 """
-from . import _library, correlation, warp
+from . import _library, correlation, solver_update, warp
 from .correlation import correlation1d, correlation1d_with
 from .reference import (
     correlation1d_backward_reference,
@@ -20,11 +20,13 @@ from .shapes import (
     Correlation1DParamValueError,
     CorrelationType,
 )
+from .solver_update import fused_update_applies, solver_update_
 from .warp import disparity_warp
 
 _library.load_library()
 correlation.register()
 warp.register()
+solver_update.register()
 
 
 def cpu_isa() -> str:
@@ -49,4 +51,6 @@ __all__ = [
     "disparity_warp",
     "disparity_warp_backward_reference",
     "disparity_warp_reference",
+    "fused_update_applies",
+    "solver_update_",
 ]

@@ -1,6 +1,7 @@
 """caffe.proto's LayerParameter with every per-layer parameter message: BVLC Caffe master's, the lmb-freiburg
-fork's (DispNet / FlowNet 2.0, ``lmb-freiburg/flownet2``; with ``accum_param`` of its later sources and
-iResNet's ``random_crop_param``, so that the published stereo files read) and this project's own, declared by the rules of
+fork's (DispNet / FlowNet 2.0, ``lmb-freiburg/flownet2``; with ``accum_param``, ``black_augmentation_param`` and
+ResampleParameter's ``factor`` of its later caffe.proto, and iResNet's ``random_crop_param``, so that the published
+stereo files read) and this project's own, declared by the rules of
 :mod:`msfnet_caffe.proto.caffe` (which holds the messages every part of the project shares).
 
 What is here:
@@ -759,11 +760,12 @@ CORRELATION_PARAMETER = MessageSchema(
     field("correlation_type", Kind.ENUM, CorrelationType.MULTIPLY, enum=CorrelationType),
 )
 
-# The fork also declares ``l2_prescale_by_channels`` (old style); the L1Loss layer does not implement it, so it
-# is left out and writing it is a SchemaError rather than a setting that would be silently ignored.
+# ``l2_prescale_by_channels`` (the fork's "old style" flag) is declared so that files carrying it read; the L1Loss
+# layer here does not implement it and refuses it when it is true (false is the default behaviour).
 L1_LOSS_PARAMETER = MessageSchema(
     "L1LossParameter",
     field("l2_per_location", Kind.BOOL, False),
+    field("l2_prescale_by_channels", Kind.BOOL, False),
     field("normalize_by_num_entries", Kind.BOOL, False),
     field("epsilon", Kind.FLOAT, 1e-2),
     field("plateau", Kind.FLOAT, 0.0),
@@ -795,13 +797,16 @@ MEAN_PARAMETER = MessageSchema(
     field("output_scale", Kind.FLOAT, 1.0),
 )
 
-# width and height have no default in the fork's caffe.proto (0 here).
+# width and height have no default in the fork's caffe.proto (0 here). ``factor`` is in the fork's later
+# caffe.proto only (next to accum_param); its sources that can be read do not use it, and the Resample layer here
+# refuses a value other than 1 rather than guess.
 RESAMPLE_PARAMETER = MessageSchema(
     "ResampleParameter",
     field("antialias", Kind.BOOL, True),
     field("width", Kind.UINT32, 0),
     field("height", Kind.UINT32, 0),
     field("type", Kind.ENUM, ResampleType.LINEAR, enum=ResampleType),
+    field("factor", Kind.FLOAT, 1.0),
 )
 
 DOWNSAMPLE_PARAMETER = MessageSchema(
@@ -833,6 +838,14 @@ ACCUM_PARAMETER = MessageSchema(
     field("top_width", Kind.UINT32, 0),
     field("size_divisible_by", Kind.UINT32, 0),
     field("have_reference", Kind.BOOL, False),
+)
+
+# The fork's later BlackAugmentation layer (FlowNet 2.0's sources): how often to black out an image and its
+# border, each drawn like an augmentation coefficient. The fork's ChannelNorm layer has no parameter message.
+BLACK_AUGMENTATION_PARAMETER = MessageSchema(
+    "BlackAugmentationParameter",
+    field("black", Kind.MESSAGE, message=RANDOM_GENERATOR_PARAMETER),
+    field("border", Kind.MESSAGE, message=RANDOM_GENERATOR_PARAMETER),
 )
 
 # iResNet's fork of the fork (leonzfa/iResNet caffe.proto): the RandomCrop layer its training files use.
@@ -936,6 +949,7 @@ _FORK_PARAMS = (
     ("lpq_loss_param", LPQ_LOSS_PARAMETER),
     ("flow_warp_param", FLOW_WARP_PARAMETER),
     ("accum_param", ACCUM_PARAMETER),
+    ("black_augmentation_param", BLACK_AUGMENTATION_PARAMETER),
     ("random_crop_param", RANDOM_CROP_PARAMETER),  # iResNet's
 )
 _PROJECT_PARAMS = (
@@ -1020,6 +1034,7 @@ PARAM_READERS: dict[str, tuple[str, ...]] = {
     "lpq_loss_param": ("LpqLoss",),
     "flow_warp_param": ("FlowWarp",),
     "accum_param": ("Accum",),
+    "black_augmentation_param": ("BlackAugmentation",),
     "random_crop_param": ("RandomCrop",),
     "stereo_data_param": ("StereoData",),
 }

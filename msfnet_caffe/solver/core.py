@@ -12,9 +12,11 @@ float32 mean, smoothed over ``average_loss`` iterations for the log; ``ApplyUpda
 clip (global L2 norm of all diffs > clip_gradients → every diff × clip / norm), then per parameter: diff ×=
 1 / iter_size, regularise (L2: diff += local_decay · w; L1: diff += local_decay · sign(w), sign(0) = 0; with
 local_decay = weight_decay · decay_mult, skipped when 0), the rule's update with local_rate = rate · lr_mult,
-and ``w −= update`` for all; ``iter += 1``; snapshot when ``iter % snapshot == 0`` or asked to; stop when asked.
-``solve()`` is ``Solver::Solve``: restore if given, step to ``max_iter``, snapshot after training (unless the last
-periodic snapshot was at that iteration), a final forward-only display and test.
+and ``w −= update`` for all (per parameter either in one pass of the fused C++ kernel or by the reference path
+of whole-tensor torch operations, with the same bits: see ``fused_update`` in :class:`Solver`); ``iter += 1``;
+snapshot when ``iter % snapshot == 0`` or asked to; stop when asked. ``solve()`` is ``Solver::Solve``: restore
+if given, step to ``max_iter``, snapshot after training (unless the last periodic snapshot was at that
+iteration), a final forward-only display and test.
 
 Inputs: a net whose blobs are fed from outside (Input layers, net inputs) needs ``train_feed(iteration,
 pass_index)`` / ``test_feed(test_net_id, test_iteration)`` returning the tensors by name; DummyData and data
@@ -50,11 +52,12 @@ from msfnet_caffe.device import select_device as _select_device
 from msfnet_caffe.errors import MsfnetCaffeError
 from msfnet_caffe.net import Net
 from msfnet_caffe.net_io import copy_from, to_caffe_layers
+from msfnet_caffe.ops.solver_update import fused_update_applies
 from msfnet_caffe.proto import Message, SchemaError, to_text
 
 from .distributed import DataParallelGroup, LaunchEnvironment
 from .lr_policy import LearningRateSchedule
-from .parameter import NetSource, Regularization, SolverMode, SolverSpec, read_solver_parameter
+from .parameter import NetSource, SolverMode, SolverSpec, read_solver_parameter
 from .resume_state import (
     apply_resume_state,
     load_resume_state,
@@ -131,18 +134,30 @@ class Solver:
             comma-separated); default the solver's own ``weights`` fields.
         parallel: the ranks of a data-parallel run (see the module docstring); None: this process alone. The
             nets must then be on ``parallel.device``.
+        fused_update: update each parameter with the fused C++ kernel where it applies (the default), else
+            always with the reference path. The rule, per parameter and iteration (:meth:`uses_fused_update`):
+            the kernel runs when the update rule has one (all six of Caffe's do) and the parameter, its gradient
+            and its history blobs are contiguous float32 CPU tensors of one shape; anything else (CUDA, float64,
+            a strided gradient) takes the reference path (the rule's ``reference_update``, whole-tensor torch
+            operations). Both give the same bits. What differs is only what a parameter's ``.grad`` holds after
+            :meth:`apply_update`: the update value on the fused path (as Caffe's diff does), the regularised
+            gradient on the reference path; the update values of the last iteration are in both cases what a
+            ``snapshot_diff`` snapshot writes.
 
     Attributes: ``spec``, ``net``, ``test_nets``, ``iter`` (updates done), ``current_step``, ``history`` (the
     rule's history blobs, Caffe's order), ``smoothed_loss``, ``test_scores`` (the last test's mean scores per
-    test net: a list of (output name, value)), ``requested_early_exit``, ``parallel``.
+    test net: a list of (output name, value)), ``requested_early_exit``, ``parallel``, ``fused_update`` (may be
+    switched between iterations).
     """
 
     def __init__(self, solver: str | os.PathLike | Message | SolverSpec, *, train_feed: Feed | None = None,
                  test_feed: TestFeed | None = None, device: torch.device | str | None = None,
-                 weights: Sequence[str] | None = None, parallel: DataParallelGroup | None = None):
+                 weights: Sequence[str] | None = None, parallel: DataParallelGroup | None = None,
+                 fused_update: bool = True):
         self.spec = solver if isinstance(solver, SolverSpec) else read_solver_parameter(solver)
         p = self.spec.params
         self.parallel = parallel
+        self.fused_update = fused_update
         log.info("Initializing solver from parameters: \n%s", to_text(self.spec.message).rstrip("\n"))
         self._on_main(self._check_snapshot_prefix)  # only rank 0 writes snapshots
         self.device = torch.device(device) if device is not None else select_device(None, self.spec)
@@ -414,16 +429,36 @@ class Solver:
             diffs = [info.parameter.grad if info.parameter.grad is not None else torch.zeros_like(info.parameter)
                      for info in self.learnable]
             self._clip_gradients(diffs)
-            updates = []
+            local_rates = [float(f32(rate) * f32(info.lr_mult)) for info in self.learnable]
+            local_decays = [float(f32(p.weight_decay) * f32(info.decay_mult)) for info in self.learnable]
+            shared = {"iteration": self.iter, "diff_scale": float(f32(1) / f32(p.iter_size)),
+                      "regularization": self.spec.regularization.value}
+            # Each parameter's update depends on nothing but its own tensors, so the order in which they are
+            # done, and which ones go together into the fused kernel's one call, does not change any bit.
+            fused = [index for index, diff in enumerate(diffs) if self.uses_fused_update(index, diff)]
+            if fused:
+                # Net::Update included; the update values are left in the diffs, as in Caffe.
+                self.rule.fused_update(fused, [self.learnable[i].parameter for i in fused], [diffs[i] for i in fused],
+                                       local_rates=[local_rates[i] for i in fused],
+                                       local_decays=[local_decays[i] for i in fused], **shared)
+            updates = list(diffs)
+            on_fused_path = set(fused)
             for index, (info, diff) in enumerate(zip(self.learnable, diffs)):
-                if p.iter_size != 1:
-                    diff.mul_(float(f32(1) / f32(p.iter_size)))
-                self._regularize(info.parameter, info.decay_mult, diff)
-                local_rate = float(f32(rate) * f32(info.lr_mult))
-                updates.append(self.rule.update_value(index, diff, local_rate, self.iter))
-            for info, update in zip(self.learnable, updates):
-                info.parameter.sub_(update)  # Net::Update: data -= diff
+                if index not in on_fused_path:
+                    updates[index] = self.rule.reference_update(index, info.parameter, diff,
+                                                                local_rate=local_rates[index],
+                                                                local_decay=local_decays[index], **shared)
+            for index, info in enumerate(self.learnable):
+                if index not in on_fused_path:
+                    info.parameter.sub_(updates[index])  # Net::Update: data -= diff
         self._diffs = updates
+
+    def uses_fused_update(self, index: int, diff: torch.Tensor) -> bool:
+        """Whether learnable parameter ``index``, with gradient ``diff``, is updated by the fused C++ kernel (see
+        the class docstring): ``fused_update`` is on, the rule has a kernel and the parameter, its gradient and
+        its history blobs are contiguous float32 CPU tensors of one shape."""
+        return (self.fused_update and self.rule.fused
+                and fused_update_applies(self.learnable[index].parameter, diff, *self.rule.histories_of(index)))
 
     def _clip_gradients(self, diffs: list[torch.Tensor]) -> None:
         clip = f32(self.spec.params.clip_gradients)
@@ -440,13 +475,6 @@ class Solver:
                      cpp_float(l2norm), cpp_float(clip), cpp_float(scale))
             for diff in diffs:
                 diff.mul_(float(scale))
-
-    def _regularize(self, weight: torch.Tensor, decay_mult: float, diff: torch.Tensor) -> None:
-        local_decay = float(f32(self.spec.params.weight_decay) * f32(decay_mult))
-        if not local_decay:
-            return
-        source = weight if self.spec.regularization is Regularization.L2 else torch.sign(weight)
-        diff.add_(source * local_decay)
 
     # --- outputs and testing --------------------------------------------------------------------------------
 
