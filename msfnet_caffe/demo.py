@@ -210,15 +210,23 @@ class LearningCurve:
         write_atomically(self.path, text.getvalue().encode(), parents=True)
 
 
-def plot_curve(rows, path: Path, reference: tuple[str, dict[str, float]] | None = None) -> bool:
-    """Draws a learning curve (rows of (iteration, training seconds, EPE, > 3 px)) into the PNG ``path``: EPE and
-    > 3 px against iterations, ``reference`` (name, {"epe", "bad3"}) as horizontal lines. Needs matplotlib (the
-    ``[plot]`` extra): False, and nothing written, without it."""
+def _pyplot():
+    """matplotlib's pyplot on its file-only backend, or None where matplotlib is not installed."""
     try:
         import matplotlib
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
+        return None
+    return plt
+
+
+def plot_curve(rows, path: Path, reference: tuple[str, dict[str, float]] | None = None) -> bool:
+    """Draws a learning curve (rows of (iteration, training seconds, EPE, > 3 px)) into the PNG ``path``: EPE and
+    > 3 px against iterations, ``reference`` (name, {"epe", "bad3"}) as horizontal lines. Needs matplotlib (the
+    ``[plot]`` extra): False, and nothing written, without it."""
+    plt = _pyplot()
+    if plt is None:
         return False
     from msfnet_caffe.training_log import write_png
 
@@ -312,12 +320,12 @@ def run_demo(*, iterations: int | None = None, pairs: int = 40, stream: TextIO |
         _say(stream, f"learning curve: the weights every {evaluate_every} iterations evaluated on {len(held_out)} "
                      f"held-out pairs, in {Path(f'{spec.snapshot_prefix}_curve.csv')} and {figure}; StereoSGBM "
                      f"there: EPE {sgbm_level['epe']:.2f} px, > 3 px {sgbm_level['bad3']:.2f} %")
+        if _pyplot() is None:
+            _say(stream, "no figure of the learning curve: it needs matplotlib (pip install 'msfnet-caffe[plot]')")
+            figure = None
         curve = LearningCurve(evaluate_every, evaluate_current, Path(f"{spec.snapshot_prefix}_curve.csv"),
                               lambda text: _say(stream, text), figure=figure, reference=("StereoSGBM", sgbm_level))
         curve.record(0, start_results["MSFNet"]["epe"], start_results["MSFNet"]["bad3"])
-        if not plot_curve(curve.rows, figure):
-            _say(stream, "no figure of the learning curve: it needs matplotlib (pip install 'msfnet-caffe[plot]')")
-            curve.figure = None
         callbacks.append(curve)
     _say(stream, f"training MSFNet on {DATA} for {max_iter} iterations on the CPU ({SOLVER}) ...")
     signals = SignalHandler()  # SIGINT and SIGTERM: snapshot and stop, as train's defaults

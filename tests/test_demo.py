@@ -215,3 +215,15 @@ def test_fast_demo_with_a_learning_curve_writes_its_table_and_figure(fast_demo):
     assert (fast_demo / "snapshots" / "tiny_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "[demo] learning curve (held-out EPE and > 3 px against iterations, StereoSGBM as lines) in " \
            "snapshots/tiny_curve.png" in stream.getvalue()
+
+
+def test_without_matplotlib_the_curve_is_its_table_and_the_demo_says_so(fast_demo, monkeypatch):
+    monkeypatch.setattr(demo, "_pyplot", lambda: None)
+    stream = io.StringIO()
+    demo.run_demo(pairs=1, stream=stream, progress=False, evaluate_every=9)
+    rows = (fast_demo / "snapshots" / "tiny_curve.csv").read_text().splitlines()
+    assert [int(row.split(",")[0]) for row in rows[1:]] == [0, 9]
+    assert not (fast_demo / "snapshots" / "tiny_curve.png").exists()
+    said = stream.getvalue()
+    assert "[demo] no figure of the learning curve: it needs matplotlib (pip install 'msfnet-caffe[plot]')" in said
+    assert "[demo] learning curve (held-out EPE" not in said
