@@ -25,7 +25,7 @@ from msfnet_caffe.timing import describe_machine
 DEFAULT_PATTERN = r"(\d+(?:\.\d+)?) s per iteration"
 
 
-def run(tree: Path, command: list[str], pattern: re.Pattern) -> tuple[float, int]:
+def run(tree: Path, command: list[str], pattern: re.Pattern) -> tuple[float, str]:
     environment = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tree), os.environ.get("PYTHONPATH", "")]))
     result = subprocess.run([sys.executable, *command], cwd=tree, env=environment, capture_output=True, text=True)
     if result.returncode != 0:

@@ -304,6 +304,9 @@ def run_demo(*, iterations: int | None = None, pairs: int = 40, stream: TextIO |
          + f"; the time per iteration measured here, and what it projects, follows after {PROJECTION_AFTER + 1} "
            f"iterations")
     callbacks = [TrainingProjection(max_iter, lambda text: _say(stream, text))]
+    fixed_methods = [("MSFNet untrained", DisparityPredictor(DEPLOY, untrained).predict), sgbm_method]
+    fixed_results: dict[str, dict[str, float]] = {}  # evaluated before training when there is a curve
+    first: dict[str, np.ndarray] = {}  # the first pair's predictions, for the figure
     curve = None
     if evaluate_every is not None:
         weights = Path(f"{spec.snapshot_prefix}_curve_weights.caffemodel")
@@ -314,9 +317,9 @@ def run_demo(*, iterations: int | None = None, pairs: int = 40, stream: TextIO |
             return result["epe"], result["bad3"]
 
         figure = Path(f"{spec.snapshot_prefix}_curve.png")
-        start_results = _evaluate([("MSFNet", DisparityPredictor(DEPLOY, untrained).predict), sgbm_method],
-                                  held_out)
-        sgbm_level = start_results["StereoSGBM"]
+        # The untrained net and SGBM once, here: the curve's start and level, and the final table's rows.
+        fixed_results = _evaluate(fixed_methods, held_out, keep_first=first)
+        sgbm_level = fixed_results["StereoSGBM"]
         _say(stream, f"learning curve: the weights every {evaluate_every} iterations evaluated on {len(held_out)} "
                      f"held-out pairs, in {Path(f'{spec.snapshot_prefix}_curve.csv')} and {figure}; StereoSGBM "
                      f"there: EPE {sgbm_level['epe']:.2f} px, > 3 px {sgbm_level['bad3']:.2f} %")
@@ -325,7 +328,7 @@ def run_demo(*, iterations: int | None = None, pairs: int = 40, stream: TextIO |
             figure = None
         curve = LearningCurve(evaluate_every, evaluate_current, Path(f"{spec.snapshot_prefix}_curve.csv"),
                               lambda text: _say(stream, text), figure=figure, reference=("StereoSGBM", sgbm_level))
-        curve.record(0, start_results["MSFNet"]["epe"], start_results["MSFNet"]["bad3"])
+        curve.record(0, fixed_results["MSFNet untrained"]["epe"], fixed_results["MSFNet untrained"]["bad3"])
         callbacks.append(curve)
     _say(stream, f"training MSFNet on {DATA} for {max_iter} iterations on the CPU ({SOLVER}) ...")
     signals = SignalHandler()  # SIGINT and SIGTERM: snapshot and stop, as train's defaults
@@ -347,10 +350,12 @@ def run_demo(*, iterations: int | None = None, pairs: int = 40, stream: TextIO |
                  f"iteration); snapshot {trained}")
 
     methods = [("MSFNet trained", DisparityPredictor(DEPLOY, trained).predict),
-               ("MSFNet untrained", DisparityPredictor(DEPLOY, untrained).predict), sgbm_method]
-    _say(stream, f"evaluating on {len(held_out)} held-out pairs, three methods each ...")
-    first: dict[str, np.ndarray] = {}
+               *(method for method in fixed_methods if method[0] not in fixed_results)]
+    names = ", ".join(name for name, _ in methods)
+    _say(stream, f"evaluating on {len(held_out)} held-out pairs: {names}"
+                 + (" (the others were before training)" if fixed_results else "") + " ...")
     results = _evaluate(methods, held_out, progress=progress, stream=stream, keep_first=first)
+    results.update(fixed_results)
     lines = [f"{'method (' + str(len(held_out)) + ' held-out synthetic pairs)':42s} {'EPE (px)':>9s} "
              f"{'>3px (%)':>9s}"]
     for name, result in results.items():

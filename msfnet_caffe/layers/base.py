@@ -167,6 +167,12 @@ class Layer(nn.Module):
     def error(self, message: str, location: Location | None = None) -> LayerError:
         return self.spec.error(message, location)
 
+    def require_4d_bottoms(self, bottom_shapes: Sequence[Shape]) -> None:
+        """A LayerError naming the first bottom whose shape is not (N, C, H, W)."""
+        for name, shape in zip(self.spec.bottoms, bottom_shapes):
+            if len(shape) != 4:
+                raise self.error(f"bottom '{name}' must be 4-D (N, C, H, W), got {shape_str(shape)}")
+
     def extra_params(self, name: str) -> Params:
         """One of the ``extra_param_fields`` messages as the prototxt gives it (its defaults when left out)."""
         schema = dict(self.extra_param_fields)[name]

@@ -91,9 +91,7 @@ class Correlation1DLayer(Layer):
     def top_shapes(self, bottom_shapes: list[Shape]) -> list[Shape]:
         a, b = (tuple(s) for s in bottom_shapes)
         names = self.spec.bottoms
-        for name, shape in zip(names, (a, b)):
-            if len(shape) != 4:
-                raise self.error(f"bottom '{name}' must be 4-D (N, C, H, W), got {shape_str(shape)}")
+        self.require_4d_bottoms((a, b))
         if a != b:
             raise self.error(f"bottoms '{names[0]}' ({shape_str(a)}) and '{names[1]}' ({shape_str(b)}) must have "
                              f"the same shape")

@@ -77,9 +77,7 @@ class DownsampleLayer(Layer):
 
     def top_shapes(self, bottom_shapes: list[Shape]) -> list[Shape]:
         names = self.spec.bottoms
-        for name, shape in zip(names, bottom_shapes):
-            if len(shape) != 4:
-                raise self.error(f"bottom '{name}' must be 4-D (N, C, H, W), got {shape_str(shape)}")
+        self.require_4d_bottoms(bottom_shapes)
         n, c, h, w = bottom_shapes[0]
         if len(bottom_shapes) == 2:
             top_h, top_w = bottom_shapes[1][2], bottom_shapes[1][3]

@@ -130,9 +130,7 @@ class FlowWarpLayer(Layer):
     def top_shapes(self, bottom_shapes: list[Shape]) -> list[Shape]:
         names = self.spec.bottoms
         image, flow = (tuple(s) for s in bottom_shapes)
-        for name, shape in zip(names, (image, flow)):
-            if len(shape) != 4:
-                raise self.error(f"bottom '{name}' must be 4-D (N, C, H, W), got {shape_str(shape)}")
+        self.require_4d_bottoms((image, flow))
         where = f" (bottoms '{names[0]}' {shape_str(image)}, '{names[1]}' {shape_str(flow)})"
         if image[0] != flow[0]:
             raise self.error("num of the inputs should be the same" + where)

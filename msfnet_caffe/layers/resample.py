@@ -185,9 +185,7 @@ class ResampleLayer(Layer):
 
     def top_shapes(self, bottom_shapes: list[Shape]) -> list[Shape]:
         names = self.spec.bottoms
-        for name, shape in zip(names, bottom_shapes):
-            if len(shape) != 4:
-                raise self.error(f"bottom '{name}' must be 4-D (N, C, H, W), got {shape_str(shape)}")
+        self.require_4d_bottoms(bottom_shapes)
         n, c, h, w = bottom_shapes[0]
         p = self.params
         if len(bottom_shapes) == 2:
