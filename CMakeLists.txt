@@ -65,6 +65,7 @@ set(MSFNET_CAFFE_OPS_SOURCES
   csrc/cpu_kernels_generic.cpp
   csrc/cpu_kernels_avx2.cpp
   csrc/cpu_kernels_avx512.cpp
+  csrc/caching_allocator.cpp
   csrc/disparity_warp.cpp
   csrc/register_ops.cpp
   csrc/solver_update.cpp
@@ -121,6 +122,7 @@ if(MSFNET_CAFFE_BUILD_TESTS)
     test_disparity_warp
     test_argument_checks
     test_solver_update
+    test_caching_allocator
   )
   foreach(_test IN LISTS MSFNET_CAFFE_TESTS)
     add_executable(${_test} csrc/tests/${_test}.cpp)

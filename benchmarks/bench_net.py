@@ -4,8 +4,8 @@ overhead, the roofline floor, the speed levers of issue 14 each against the old 
 
 Runs, in one process and so under the same conditions (prototxt/msfnet_train.prototxt's layers at
 --batch x 3 x --height x --width, default the paper's crop 1 x 3 x 384 x 768), after
-msfnet_caffe.allocator.keep_freed_memory() as the command line does (``--malloc default`` leaves glibc's
-defaults):
+the allocator the command line sets (msfnet_caffe.allocator.cache_large_blocks(); ``--malloc mallopt``:
+keep_freed_memory() instead, ``--malloc default``: torch's and glibc's defaults):
 
 1. ``Net`` forward (deploy: no losses, under ``torch.no_grad``) and forward + backward (training net: the
    forward, ``net.loss()``, ``backward()``).
@@ -34,8 +34,9 @@ defaults):
 7. Concat: the deploy forward's time in Concat layers, the most that producers writing into one buffer could
    save (not implemented: torch's convolutions have no ``out=``).
 8. The allocator lever and the whole change: the deploy forward in fresh subprocesses (mallopt is per process):
-   glibc's defaults with the old path (before issue 14), keep_freed_memory() with the old path, and
-   keep_freed_memory() with the new path, alternating over --malloc-rounds; ratios of the medians.
+   glibc's defaults with the old path (before issue 14), the --malloc allocator (the caching one unless
+   ``mallopt``) with the old path, and the same with the new path, alternating over --malloc-rounds; ratios of
+   the medians.
 9. ``--compile``: torch.compile of the deploy forward, once (compile time, then eager against compiled).
 10. Peak memory of one forward + backward in a fresh subprocess: the peak resident set size (VmHWM) after
    the pass, and its excess over the one after building the net (parameters, no activations yet).
@@ -66,7 +67,7 @@ import torch
 import torch.nn.functional as F
 
 from msfnet_caffe import models
-from msfnet_caffe.allocator import keep_freed_memory, large_blocks_are_mapped
+from msfnet_caffe.allocator import cache_large_blocks, keep_freed_memory, large_blocks_are_mapped
 from msfnet_caffe.cli import layer_flops
 from msfnet_caffe.layers.base import count
 from msfnet_caffe.layers.base_conv import BaseConvolutionLayer
@@ -303,8 +304,8 @@ def convolution_layouts(net: Net, rounds: int) -> list[dict]:
 
 def forward_child(args) -> None:
     """Run in a subprocess: the deploy forward's times (one warm-up, --repeats timed), with glibc's malloc
-    defaults or after keep_freed_memory() (--malloc tuned), on the old or new path (--path); prints JSON."""
-    tuning = keep_freed_memory() if args.malloc == "tuned" else None
+    defaults or with the --malloc allocator, on the old or new path (--path); prints JSON."""
+    tuning = set_allocator(args.malloc)
     deploy = Net(models.render("msfnet_deploy.prototxt", batch=args.batch, height=args.height, width=args.width),
                  "TEST", seed=1)
     feeds = random_feeds(deploy)
@@ -319,6 +320,11 @@ def forward_child(args) -> None:
     times = timed(forward, args.repeats)
     print(json.dumps({"malloc": args.malloc, "path": args.path, "times_s": times, "mapped": large_blocks_are_mapped(),
                       "tuning": tuning.describe() if tuning else "glibc defaults"}))
+
+
+def set_allocator(choice: str):
+    """--malloc: the caching allocator (as the command line), glibc's mallopt thresholds, or nothing (None)."""
+    return {"cache": cache_large_blocks, "mallopt": keep_freed_memory}.get(choice, lambda: None)()
 
 
 def child_command(args, *extra: str) -> list[str]:
@@ -345,7 +351,7 @@ def peak_rss_kib() -> int:
 
 def peak_memory_child(args) -> None:
     """Run in a subprocess: prints the peak RSS (KiB) after setup and after one forward + backward."""
-    keep_freed_memory()
+    set_allocator(args.malloc)
     net = Net(models.render("msfnet_train.prototxt", data=None, batch=args.batch, height=args.height,
                              width=args.width),
               "TRAIN", seed=1)
@@ -395,9 +401,9 @@ def main() -> None:
     parser.add_argument("--memory-child", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--forward-child", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--path", choices=["old", "new"], default="new", help=argparse.SUPPRESS)
-    parser.add_argument("--malloc", choices=["default", "tuned"], default="tuned",
-                        help="this process's malloc: tuned (keep_freed_memory(), as the command line) or glibc's "
-                             "default")
+    parser.add_argument("--malloc", choices=["cache", "mallopt", "default"], default="cache",
+                        help="this process's allocator: cache (cache_large_blocks(), as the command line), mallopt "
+                             "(keep_freed_memory()) or default (torch's and glibc's)")
     args = parser.parse_args()
     args.repeats = max(1, args.repeats if args.repeats is not None else (2 if args.quick else 5))
     args.height = args.height or (128 if args.quick else 384)
@@ -417,7 +423,7 @@ def main() -> None:
         forward_child(args)
         return
 
-    tuning = keep_freed_memory() if args.malloc == "tuned" else None
+    tuning = set_allocator(args.malloc)
     sizes = {"batch": args.batch, "height": args.height, "width": args.width}
     machine = describe_machine()
     copy = measure_copy()
@@ -610,7 +616,8 @@ def main() -> None:
         run_compile_lever(deploy, deploy_feeds, new, lever_rounds, results)
 
     if malloc_rounds > 0:
-        configurations = (("default", "old"), ("tuned", "old"), ("tuned", "new"))
+        tuned = args.malloc if args.malloc != "default" else "cache"
+        configurations = (("default", "old"), (tuned, "old"), (tuned, "new"))
         runs: dict[tuple[str, str], list[float]] = {c: [] for c in configurations}
         for _ in range(malloc_rounds):
             for malloc, path in configurations:
@@ -624,24 +631,24 @@ def main() -> None:
         for (malloc, path), times in runs.items():
             print(f"    malloc {malloc:7s} path {path}: min {min(times) * 1e3:9.1f} ms, median "
                   f"{medians[(malloc, path)] * 1e3:9.1f} ms")
-        allocator = medians[("default", "old")] / medians[("tuned", "old")]
-        layer_levers = medians[("tuned", "old")] / medians[("tuned", "new")]
-        overall = medians[("default", "old")] / medians[("tuned", "new")]
-        best_new = min(runs[("tuned", "new")])
+        allocator = medians[("default", "old")] / medians[(tuned, "old")]
+        layer_levers = medians[(tuned, "old")] / medians[(tuned, "new")]
+        overall = medians[("default", "old")] / medians[(tuned, "new")]
+        best_new = min(runs[(tuned, "new")])
         results["subprocess_ratios"] = {"allocator": allocator, "layer_levers": layer_levers, "overall": overall,
                                         "new_over_floor": best_new / net_floor}
-        print(f"Allocator lever (old path): {allocator:.2f}x; the layer levers (tuned malloc): {layer_levers:.2f}x; "
+        print(f"Allocator lever ({tuned}, old path): {allocator:.2f}x; the layer levers ({tuned}): {layer_levers:.2f}x; "
               f"the whole change, before issue 14 -> now: {overall:.2f}x (median / median); goal >= 2.3x: "
               f"{'met' if overall >= 2.3 else 'NOT met'}; now {best_new * 1e3:.1f} ms (min) = "
               f"{best_new / net_floor:.2f}x the floor")
 
     memory = {}
     for path in ("old", "new"):
-        child = subprocess.run(child_command(args, "--memory-child", "--path", path), capture_output=True, text=True,
-                               check=True)
+        child = subprocess.run(child_command(args, "--memory-child", "--path", path, "--malloc", args.malloc),
+                               capture_output=True, text=True, check=True, env=child_env())
         memory[path] = json.loads(child.stdout.strip().splitlines()[-1])
     results["memory_kib"] = memory
-    print("Peak memory of forward + backward (fresh process, keep_freed_memory(), VmHWM): " + "; ".join(
+    print(f"Peak memory of forward + backward (fresh process, allocator {args.malloc}, VmHWM): " + "; ".join(
         f"{path} path {m['peak_kib'] / 2**20:.2f} GiB total, {(m['peak_kib'] - m['setup_kib']) / 2**20:.2f} GiB "
         f"above the built net ({m['setup_kib'] / 2**20:.2f} GiB)" for path, m in memory.items()))
     if args.json:

@@ -7,8 +7,9 @@ prototxt/msfnet_train.prototxt's layers with Input layers fed fixed random data,
 Prints the machine (CPU model, instruction set, float32 matmul rate: msfnet_caffe.timing.describe_machine), then
 the min and median seconds per iteration after one warm-up iteration, and the process's peak resident set size
 (VmHWM). Defaults: 128 x 256 (the demo's crop when issue 14 was filed); ``--height 384 --width 768`` is the
-paper's setting. The allocator is set as ``msfnet-caffe train`` sets it (:func:`msfnet_caffe.allocator.cli_tuning`;
-``MSFNET_CAFFE_MALLOC=default`` keeps glibc's defaults).
+paper's setting. The allocator is set as ``msfnet-caffe train`` sets it (:func:`msfnet_caffe.allocator.cli_tuning`:
+the caching CPU allocator; ``MSFNET_CAFFE_MALLOC=mallopt`` takes glibc's mallopt thresholds instead,
+``MSFNET_CAFFE_MALLOC=default`` neither).
 
 ``--update`` picks the solver's update path (Solver's ``fused_update``): ``fused`` (the C++ kernel, the
 default of the Solver), ``reference`` (whole-tensor torch operations) or ``both`` (the default here): the
@@ -54,8 +55,8 @@ def main() -> None:
     parser.add_argument("--update", choices=["both", "fused", "reference"], default="both")
     args = parser.parse_args()
     h, w, n = args.height, args.width, args.batch
-    # The allocator as `msfnet-caffe train` sets it (MSFNET_CAFFE_MALLOC=default: glibc's defaults), so that the
-    # figure is the command's.
+    # The allocator as `msfnet-caffe train` sets it (MSFNET_CAFFE_MALLOC picks another), so that the figure is
+    # the command's.
     print(f"allocator: {cli_tuning().describe()}", flush=True)
     print(describe_machine().describe(), flush=True)  # the figure below means little without it
     with tempfile.TemporaryDirectory() as directory:

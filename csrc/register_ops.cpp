@@ -4,6 +4,9 @@
 // custom operators.
 #include <torch/library.h>
 
+#include <vector>
+
+#include "caching_allocator.h"
 #include "ops.h"
 
 TORCH_LIBRARY(msfnet_caffe, m) {
@@ -25,6 +28,15 @@ TORCH_LIBRARY(msfnet_caffe, m) {
       "float[] local_decays, float[] local_rates, float momentum, float momentum2, "
       "float rms_decay, float delta) -> ()");
   m.def("cpu_isa() -> str", &msfnet_caffe::cpu_isa);
+  // The caching CPU allocator (caching_allocator.h): no tensors, so one kernel for every backend.
+  m.def("caching_allocator_install() -> bool", &msfnet_caffe::install_caching_cpu_allocator);
+  m.def("caching_allocator_installed() -> bool", &msfnet_caffe::caching_cpu_allocator_installed);
+  m.def("caching_allocator_release() -> int", &msfnet_caffe::release_cached_cpu_blocks);
+  m.def("caching_allocator_stats() -> int[]", []() {
+    auto s = msfnet_caffe::caching_cpu_allocator_stats();
+    return std::vector<int64_t>{s.in_use_bytes, s.cached_bytes, s.mapped_bytes, s.peak_in_use_bytes,
+                                s.peak_mapped_bytes, s.hits, s.trims, s.grows, s.misses, s.unmapped_bytes};
+  });
 }
 
 TORCH_LIBRARY_IMPL(msfnet_caffe, CPU, m) {

@@ -8,9 +8,10 @@ the data tools ``crl-filter``, ``kitti-split`` (:mod:`msfnet_caffe.data.lists`) 
 below keeps the logic; this one only parses arguments and reports errors.
 
 At start-up (after parsing the arguments) the command line calls
-:func:`msfnet_caffe.allocator.keep_freed_memory` (glibc: freed large blocks are kept for reuse, 1.4x to 2.3x
-faster MSFNet forwards) unless ``MSFNET_CAFFE_MALLOC=default`` is set or the environment sets glibc's malloc
-itself (:func:`msfnet_caffe.allocator.cli_tuning`); ``-v`` logs what it did.
+:func:`msfnet_caffe.allocator.cache_large_blocks` (torch's CPU allocator becomes a caching one: freed large blocks
+are kept for reuse, 1.4x to 2.3x faster MSFNet forwards than with fresh memory) unless ``MSFNET_CAFFE_MALLOC``
+says otherwise (``mallopt``: glibc's thresholds instead; ``default``: neither) or the environment sets glibc's
+malloc itself (:func:`msfnet_caffe.allocator.cli_tuning`); ``-v`` logs what it did.
 
 ``msfnet-caffe net --model NET.prototxt [--phase TRAIN|TEST] [--weights W.caffemodel] [-v]`` builds the net
 (Caffe's include / exclude rules select the layers of the phase, TEST by default), loads the weights if given
@@ -660,9 +661,10 @@ def _run(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> int:
         root.setLevel(logging.INFO)
     from msfnet_caffe.allocator import cli_tuning
 
-    # glibc: keep freed activations for reuse, unless MSFNET_CAFFE_MALLOC=default (msfnet_caffe/allocator.py)
-    logging.getLogger("msfnet_caffe.allocator").info(cli_tuning().describe())
+    # Keep freed activations for reuse (the caching CPU allocator), unless MSFNET_CAFFE_MALLOC says otherwise
+    # (msfnet_caffe/allocator.py).
     try:
+        logging.getLogger("msfnet_caffe.allocator").info(cli_tuning().describe())
         status = args.run(args, sys.stdout)  # a command may return its exit status (the demo's 128 + signal)
     except MsfnetCaffeError as error:
         return _report(error)

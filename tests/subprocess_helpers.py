@@ -13,10 +13,10 @@ from pathlib import Path
 
 
 def default_signals() -> None:
-    """Popen's preexec_fn: the child starts with SIGINT / SIGTERM at their defaults even when these tests run in a
-    process that ignores them (pytest started in the background), since a signal ignored at start stays ignored
-    in training."""
-    for signum in (signal.SIGINT, signal.SIGTERM):
+    """Popen's preexec_fn: the child starts with SIGINT / SIGTERM / SIGHUP at their defaults even when these tests
+    run in a process that ignores them (pytest started in the background, or under nohup), since a signal ignored
+    at start stays ignored in training."""
+    for signum in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(signum, signal.SIG_DFL)
 
 
