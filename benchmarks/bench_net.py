@@ -637,7 +637,8 @@ def main() -> None:
         best_new = min(runs[(tuned, "new")])
         results["subprocess_ratios"] = {"allocator": allocator, "layer_levers": layer_levers, "overall": overall,
                                         "new_over_floor": best_new / net_floor}
-        print(f"Allocator lever ({tuned}, old path): {allocator:.2f}x; the layer levers ({tuned}): {layer_levers:.2f}x; "
+        print(f"Allocator lever ({tuned}, old path): {allocator:.2f}x; the layer levers ({tuned}): "
+              f"{layer_levers:.2f}x; "
               f"the whole change, before issue 14 -> now: {overall:.2f}x (median / median); goal >= 2.3x: "
               f"{'met' if overall >= 2.3 else 'NOT met'}; now {best_new * 1e3:.1f} ms (min) = "
               f"{best_new / net_floor:.2f}x the floor")

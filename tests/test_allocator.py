@@ -113,7 +113,8 @@ print(json.dumps({
 
 
 def test_the_caching_allocator_gives_the_same_training_bits_and_reuses_blocks(tmp_path):
-    done = subprocess.run([sys.executable, "-c", TRAINING, str(tmp_path)], capture_output=True, text=True)
+    done = subprocess.run([sys.executable, "-c", TRAINING, str(tmp_path)], capture_output=True, text=True,
+                          check=False)  # the assertion below shows the child's stderr
     assert done.returncode == 0, done.stderr
     result = json.loads(done.stdout.strip().splitlines()[-1])
     assert result["same"] is True
