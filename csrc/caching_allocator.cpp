@@ -79,9 +79,7 @@ class CachingCpuAllocator final : public c10::Allocator {
       free_.erase(fit);
       stats_.cached_bytes -= block;
       ++stats_.hits;
-      in_use_[data] = block;
-      note_use(block);
-      return data;
+      return hand_out(data, block);
     }
     int64_t peak = std::max(stats_.peak_in_use_bytes, stats_.in_use_bytes + static_cast<int64_t>(size));
     int64_t limit = peak + peak / 8;
@@ -99,9 +97,7 @@ class CachingCpuAllocator final : public c10::Allocator {
       stats_.mapped_bytes -= block - size;
       stats_.unmapped_bytes += block - size;
       ++stats_.trims;
-      in_use_[data] = size;
-      note_use(size);
-      return data;
+      return hand_out(data, size);
     }
 #if defined(__linux__)  // mremap is Linux's
     if (over && smaller_cached) {
@@ -118,9 +114,7 @@ class CachingCpuAllocator final : public c10::Allocator {
       if (data != MAP_FAILED) {
         stats_.mapped_bytes += size;
         ++stats_.grows;
-        in_use_[data] = size;
-        note_use(size);
-        return data;
+        return hand_out(data, size);
       }
       munmap(old_data, old_size);
       stats_.unmapped_bytes += old_size;
@@ -135,10 +129,8 @@ class CachingCpuAllocator final : public c10::Allocator {
     TORCH_CHECK(data != MAP_FAILED, "msfnet_caffe caching CPU allocator: cannot map ", size, " bytes (",
                 std::strerror(errno), ")");
     stats_.mapped_bytes += size;
-    in_use_[data] = size;
-    note_use(size);
     ++stats_.misses;
-    return data;
+    return hand_out(data, size);
   }
 
   bool give_back(void* data) {
@@ -153,10 +145,13 @@ class CachingCpuAllocator final : public c10::Allocator {
     return true;
   }
 
-  void note_use(size_t size) {
+  // Every branch of take() ends here: the block is in use, and the peaks follow.
+  void* hand_out(void* data, size_t size) {
+    in_use_[data] = size;
     stats_.in_use_bytes += size;
     if (stats_.in_use_bytes > stats_.peak_in_use_bytes) stats_.peak_in_use_bytes = stats_.in_use_bytes;
     if (stats_.mapped_bytes > stats_.peak_mapped_bytes) stats_.peak_mapped_bytes = stats_.mapped_bytes;
+    return data;
   }
 
   // Unmaps cached blocks of `deficit` bytes or more in all: the smallest single block that covers what is left

@@ -32,6 +32,7 @@ TORCH_LIBRARY(msfnet_caffe, m) {
   m.def("caching_allocator_install() -> bool", &msfnet_caffe::install_caching_cpu_allocator);
   m.def("caching_allocator_installed() -> bool", &msfnet_caffe::caching_cpu_allocator_installed);
   m.def("caching_allocator_release() -> int", &msfnet_caffe::release_cached_cpu_blocks);
+  m.def("caching_allocator_min_block() -> int", []() { return static_cast<int64_t>(msfnet_caffe::kCachedBlockMin); });
   m.def("caching_allocator_stats() -> int[]", []() {
     auto s = msfnet_caffe::caching_cpu_allocator_stats();
     return std::vector<int64_t>{s.in_use_bytes, s.cached_bytes, s.mapped_bytes, s.peak_in_use_bytes,

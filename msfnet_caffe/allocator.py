@@ -54,7 +54,6 @@ M_MMAP_THRESHOLD = -3
 
 INT_MAX = 2 ** 31 - 1
 MMAP_THRESHOLD_MAX_OLD = 32 * 1024 * 1024  # DEFAULT_MMAP_THRESHOLD_MAX on 64-bit: 4 * 1024 * 1024 * sizeof(long)
-CACHED_BLOCK_MIN = 1 << 20  # csrc/caching_allocator.h's kCachedBlockMin
 
 
 @dataclass(frozen=True)
@@ -119,8 +118,10 @@ def _operators():
 def cache_large_blocks() -> Tuning:
     """Installs the caching CPU allocator (see the module docstring) for the rest of the process; ``settings``
     says the smallest block it caches. Calling it again changes nothing."""
-    _operators().caching_allocator_install()
-    return Tuning(True, {"smallest cached block (bytes)": CACHED_BLOCK_MIN}, "", "caching CPU allocator")
+    operators = _operators()
+    operators.caching_allocator_install()
+    return Tuning(True, {"smallest cached block (bytes)": operators.caching_allocator_min_block()}, "",
+                  "caching CPU allocator")
 
 
 @dataclass(frozen=True)

@@ -263,7 +263,7 @@ def _cmd_demo(args: argparse.Namespace, out) -> int:
             raise UsageError(f"{option} must be at least 1, got {value}")
     try:
         run_demo(iterations=args.iterations, pairs=args.pairs, progress=not args.no_progress,
-                 evaluate_every=args.evaluate_every)
+                 evaluate_every=args.evaluate_every, snapshot=args.snapshot)
     except DemoStopped as stopped:
         return 128 + stopped.signum
     return 0
@@ -285,6 +285,9 @@ def _add_demo_command(commands) -> None:
     demo.add_argument("--evaluate-every", type=int, default=None, metavar="K",
                       help="the learning curve: evaluate the weights at iteration 0 and every K iterations on the "
                            "held-out pairs (CSV and figure next to the snapshots)")
+    demo.add_argument("--snapshot", metavar="X.solverstate",
+                      help="resume the training of an earlier demo run from this solver state (with "
+                           "--evaluate-every, its learning curve goes on)")
     demo.add_argument("--no-progress", action="store_true",
                       help="no progress line while training and no progress bar while evaluating")
     demo.set_defaults(run=_cmd_demo)

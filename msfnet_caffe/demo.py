@@ -25,6 +25,10 @@ while evaluating):
    evaluation ``<snapshot_prefix>_curve.csv`` is rewritten and ``<snapshot_prefix>_curve.png`` redrawn (held-out
    EPE and > 3 px against iterations, StereoSGBM's levels as lines; matplotlib, the ``[plot]`` extra), so a run
    stopped early keeps its curve so far. The evaluation time is not counted in the training time printed.
+5. ``snapshot=S`` (``--snapshot S.solverstate``, a snapshot of an earlier demo run) resumes that run's training,
+   exactly (:meth:`Solver.restore` and the snapshot's side file): a long run may be stopped (Ctrl-C snapshots)
+   and continued. With the learning curve, the CSV's rows up to the snapshot's iteration are kept and the
+   curve goes on from them (:meth:`LearningCurve.resume`).
 
 Paths are relative to the current directory (run it from the repository root, as Caffe's examples).
 """
@@ -41,7 +45,7 @@ from typing import TextIO
 
 import numpy as np
 
-from msfnet_caffe.errors import MissingFileError
+from msfnet_caffe.errors import FileError, MissingFileError, UsageError
 from msfnet_caffe.progress import duration, erase_line
 
 __all__ = ["DATA_ARGUMENTS", "MEASURED_DURATIONS", "DemoStopped", "LearningCurve", "TrainingProjection",
@@ -184,6 +188,27 @@ class LearningCurve:
         running = self.clock() - self._since if self._since is not None else 0.0
         return self._training_seconds + running
 
+    def resume(self, iteration: int) -> int:
+        """A run resumed at ``iteration`` continues the curve at ``path``: its rows up to that iteration are
+        kept (those past it belong to the weights the resumed run replaces) and the training seconds go on from
+        the last of them. Returns the number of rows kept: 0 when there is no table yet."""
+        if not self.path.is_file():
+            return 0
+        with self.path.open(newline="") as table:
+            reader = csv.reader(table)
+            header = next(reader, None)
+            if header is None or tuple(header) != self.COLUMNS:
+                raise FileError(self.path, f"not a learning curve: its header is {header}, expected "
+                                           f"{','.join(self.COLUMNS)}")
+            try:
+                rows = [(int(row[0]), float(row[1]), float(row[2]), float(row[3])) for row in reader if row]
+            except (ValueError, IndexError) as error:
+                raise FileError(self.path, f"line {reader.line_num}: not a row of {','.join(self.COLUMNS)} "
+                                           f"({error})") from None
+        self.rows = [row for row in rows if row[0] <= iteration]
+        self._training_seconds = self.rows[-1][1] if self.rows else 0.0
+        return len(self.rows)
+
     def record(self, iteration: int, epe: float, bad3: float) -> None:
         self.rows.append((iteration, round(self._training_seconds, 1), epe, bad3))
         self.say(f"held-out pairs at iteration {iteration}: EPE {epe:.2f} px, > 3 px {bad3:.2f} %")
@@ -267,10 +292,13 @@ def _solver_with(iterations: int | None):
 
 
 def run_demo(*, iterations: int | None = None, pairs: int = 40, stream: TextIO | None = None,
-             progress: bool = True, evaluate_every: int | None = None) -> dict[str, dict[str, float]]:
-    """Runs the demo (see the module docstring) and returns {method: {"epe": ..., "bad3": ...}}."""
+             progress: bool = True, evaluate_every: int | None = None,
+             snapshot: str | None = None) -> dict[str, dict[str, float]]:
+    """Runs the demo (see the module docstring) and returns {method: {"epe": ..., "bad3": ...}}. ``snapshot``
+    (a ``.solverstate`` of an earlier demo run) resumes its training, as ``msfnet-caffe train --snapshot``."""
     import torch
 
+    from msfnet_caffe.caffemodel import read_solverstate
     from msfnet_caffe.classical import sgbm_disparity
     from msfnet_caffe.data import SyntheticStereo
     from msfnet_caffe.inference import DisparityPredictor
@@ -283,11 +311,17 @@ def run_demo(*, iterations: int | None = None, pairs: int = 40, stream: TextIO |
     for path in (SOLVER, DEPLOY):
         if not Path(path).is_file():
             raise MissingFileError(path, "demo", "not found; run the demo from the repository root")
+    if snapshot is not None and not Path(snapshot).is_file():
+        raise MissingFileError(snapshot, "demo --snapshot", "not found")
     _ensure_data(stream)
     Path("snapshots").mkdir(exist_ok=True)
+    resumed_at = read_solverstate(snapshot).iter if snapshot is not None else 0
     solver_source = _solver_with(iterations)
     spec = read_solver_parameter(solver_source)
     max_iter = spec.params.max_iter
+    if resumed_at >= max_iter:
+        raise UsageError(f"demo --snapshot: {snapshot} is at iteration {resumed_at}, and the run ends at iteration "
+                         f"{max_iter}: give --iterations N with N > {resumed_at}")
     test_set = SyntheticStereo(str(DATA), split="TEST", targets=("disparity",))
     held_out = [_pair(test_set[index]) for index in range(min(pairs, len(test_set)))]
 
@@ -307,7 +341,7 @@ def run_demo(*, iterations: int | None = None, pairs: int = 40, stream: TextIO |
     fixed_methods = [("MSFNet untrained", DisparityPredictor(DEPLOY, untrained).predict), sgbm_method]
     fixed_results: dict[str, dict[str, float]] = {}  # evaluated before training when there is a curve
     first: dict[str, np.ndarray] = {}  # the first pair's predictions, for the figure
-    curve = None
+    curve, kept = None, 0  # kept: the learning curve's rows taken over from the run resumed
     if evaluate_every is not None:
         weights = Path(f"{spec.snapshot_prefix}_curve_weights.caffemodel")
 
@@ -328,16 +362,26 @@ def run_demo(*, iterations: int | None = None, pairs: int = 40, stream: TextIO |
             figure = None
         curve = LearningCurve(evaluate_every, evaluate_current, Path(f"{spec.snapshot_prefix}_curve.csv"),
                               lambda text: _say(stream, text), figure=figure, reference=("StereoSGBM", sgbm_level))
-        curve.record(0, fixed_results["MSFNet untrained"]["epe"], fixed_results["MSFNet untrained"]["bad3"])
+        if snapshot is not None:
+            kept = curve.resume(resumed_at)
+        if kept:
+            _say(stream, f"the learning curve goes on from its {kept} rows up to iteration {resumed_at} in "
+                         f"{curve.path}")
+        else:
+            curve.record(0, fixed_results["MSFNet untrained"]["epe"], fixed_results["MSFNet untrained"]["bad3"])
         callbacks.append(curve)
-    _say(stream, f"training MSFNet on {DATA} for {max_iter} iterations on the CPU ({SOLVER}) ...")
+    if snapshot is not None:
+        _say(stream, f"resuming the training of MSFNet on {DATA} from {snapshot} at iteration {resumed_at}, to "
+                     f"iteration {max_iter}, on the CPU ({SOLVER}) ...")
+    else:
+        _say(stream, f"training MSFNet on {DATA} for {max_iter} iterations on the CPU ({SOLVER}) ...")
     signals = SignalHandler()  # SIGINT and SIGTERM: snapshot and stop, as train's defaults
     start = time.perf_counter()
     if curve is not None:
         curve.start()
     solver = train(solver_source if isinstance(solver_source, str) else _written(solver_source, spec),
-                   progress=progress, quiet=True, stream=stream, gpu="cpu", callbacks=callbacks,
-                   signals=signals)
+                   snapshot=snapshot, progress=progress, quiet=True, stream=stream, gpu="cpu",
+                   callbacks=callbacks, signals=signals)
     seconds = time.perf_counter() - start
     trained = Path(f"{spec.snapshot_prefix}_iter_{solver.iter}.caffemodel")
     if signals.stopped_by is not None:
@@ -346,8 +390,10 @@ def run_demo(*, iterations: int | None = None, pairs: int = 40, stream: TextIO |
         raise DemoStopped(signals.stopped_by)
     if curve is not None:
         seconds = curve.training_seconds()
-    _say(stream, f"trained {solver.iter} iterations in {seconds:.0f} s ({seconds / max(solver.iter, 1):.2f} s per "
-                 f"iteration); snapshot {trained}")
+    # The seconds are this run's, or the curve's, which go on from the earlier run's when it was continued.
+    timed = solver.iter - (0 if kept else resumed_at)
+    _say(stream, f"trained {timed} iterations in {seconds:.0f} s ({seconds / max(timed, 1):.2f} s per iteration); "
+                 f"snapshot {trained}")
 
     methods = [("MSFNet trained", DisparityPredictor(DEPLOY, trained).predict),
                *(method for method in fixed_methods if method[0] not in fixed_results)]

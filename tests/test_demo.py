@@ -227,3 +227,50 @@ def test_without_matplotlib_the_curve_is_its_table_and_the_demo_says_so(fast_dem
     said = stream.getvalue()
     assert "[demo] no figure of the learning curve: it needs matplotlib (pip install 'msfnet-caffe[plot]')" in said
     assert "[demo] learning curve (held-out EPE" not in said
+
+
+def test_a_resumed_learning_curve_keeps_its_rows_up_to_the_snapshot_and_its_training_seconds(tmp_path):
+    path = tmp_path / "curve.csv"
+    path.write_text("iteration,training_seconds,epe,bad3\n0,0.0,20.0,100.0\n2,6.0,5.0,50.0\n4,12.0,2.5,25.0\n")
+    clock, said = FakeClock(), []
+    curve = demo.LearningCurve(2, lambda solver: (1.0, 10.0), path, said.append, clock=clock)
+    assert curve.resume(3) == 2  # the row of iteration 4 came from weights the resumed run replaces
+    assert curve.rows == [(0, 0.0, 20.0, 100.0), (2, 6.0, 5.0, 50.0)]
+    curve.start()
+    clock.now += 3.0
+    curve(SimpleNamespace(iter=4))
+    assert curve.rows[-1] == (4, 9.0, 1.0, 10.0)
+    assert path.read_text().splitlines()[1:] == ["0,0.0,20.0,100.0", "2,6.0,5.0,50.0", "4,9.0,1.0,10.0"]
+    assert demo.LearningCurve(2, None, tmp_path / "none.csv", said.append).resume(3) == 0
+    path.write_text("iteration,seconds\n0,0.0\n")
+    with pytest.raises(demo.FileError, match=r"curve\.csv: not a learning curve: its header is \['iteration', "
+                                             r"'seconds'\], expected iteration,training_seconds,epe,bad3"):
+        curve.resume(3)
+    path.write_text("iteration,training_seconds,epe,bad3\n0,0.0,20.0,100.0\n2,6.0,five,50.0\n")
+    with pytest.raises(demo.FileError, match=r"curve\.csv: line 3: not a row of iteration,training_seconds"):
+        curve.resume(3)
+
+
+def test_a_demo_resumed_from_its_snapshot_continues_its_curve_and_ends_as_the_whole_run(fast_demo):
+    whole = demo.run_demo(pairs=2, stream=io.StringIO(), progress=False, evaluate_every=3)
+    whole_rows = (fast_demo / "snapshots" / "tiny_curve.csv").read_text().splitlines()
+    for path in (fast_demo / "snapshots").iterdir():
+        path.unlink()
+    demo.run_demo(iterations=6, pairs=2, stream=io.StringIO(), progress=False, evaluate_every=3)
+    stream = io.StringIO()
+    resumed = demo.run_demo(iterations=9, pairs=2, stream=stream, progress=False, evaluate_every=3,
+                            snapshot="snapshots/tiny_iter_6.solverstate")
+    said = stream.getvalue()
+    assert "[demo] the learning curve goes on from its 3 rows up to iteration 6 in snapshots/tiny_curve.csv" in said
+    assert ("[demo] resuming the training of MSFNet on data/synthetic from snapshots/tiny_iter_6.solverstate at "
+            "iteration 6, to iteration 9") in said
+    rows = (fast_demo / "snapshots" / "tiny_curve.csv").read_text().splitlines()
+    assert [int(row.split(",")[0]) for row in rows[1:]] == [0, 3, 6, 9]
+    # Resuming is exact: the same scores at every point as the uninterrupted run, and the same final table.
+    assert [row.split(",")[2:] for row in rows] == [row.split(",")[2:] for row in whole_rows]
+    assert resumed == whole
+    with pytest.raises(demo.UsageError, match=r"snapshots/tiny_iter_9\.solverstate is at iteration 9, and the run "
+                                              r"ends at iteration 9: give --iterations N with N > 9"):
+        demo.run_demo(pairs=1, stream=io.StringIO(), progress=False, snapshot="snapshots/tiny_iter_9.solverstate")
+    with pytest.raises(demo.MissingFileError, match="snapshots/none.solverstate"):
+        demo.run_demo(pairs=1, stream=io.StringIO(), progress=False, snapshot="snapshots/none.solverstate")
