@@ -274,3 +274,9 @@ def test_a_demo_resumed_from_its_snapshot_continues_its_curve_and_ends_as_the_wh
         demo.run_demo(pairs=1, stream=io.StringIO(), progress=False, snapshot="snapshots/tiny_iter_9.solverstate")
     with pytest.raises(demo.MissingFileError, match="snapshots/none.solverstate"):
         demo.run_demo(pairs=1, stream=io.StringIO(), progress=False, snapshot="snapshots/none.solverstate")
+
+
+def test_the_learning_curve_s_evaluations_leave_the_training_as_it_would_be_without_them(fast_demo):
+    observed = demo.run_demo(pairs=2, stream=io.StringIO(), progress=False, evaluate_every=2)
+    plain = demo.run_demo(pairs=2, stream=io.StringIO(), progress=False)
+    assert observed["MSFNet trained"] == plain["MSFNet trained"]
