@@ -67,7 +67,7 @@ import torch
 import torch.nn.functional as F
 
 from msfnet_caffe import models
-from msfnet_caffe.allocator import cache_large_blocks, keep_freed_memory, large_blocks_are_mapped
+from msfnet_caffe.allocator import large_blocks_are_mapped, set_allocator
 from msfnet_caffe.cli import layer_flops
 from msfnet_caffe.layers.base import count
 from msfnet_caffe.layers.base_conv import BaseConvolutionLayer
@@ -320,11 +320,6 @@ def forward_child(args) -> None:
     times = timed(forward, args.repeats)
     print(json.dumps({"malloc": args.malloc, "path": args.path, "times_s": times, "mapped": large_blocks_are_mapped(),
                       "tuning": tuning.describe() if tuning else "glibc defaults"}))
-
-
-def set_allocator(choice: str):
-    """--malloc: the caching allocator (as the command line), glibc's mallopt thresholds, or nothing (None)."""
-    return {"cache": cache_large_blocks, "mallopt": keep_freed_memory}.get(choice, lambda: None)()
 
 
 def child_command(args, *extra: str) -> list[str]:

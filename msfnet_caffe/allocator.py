@@ -43,7 +43,7 @@ from dataclasses import dataclass, field
 
 __all__ = ["CHOICES", "ENV", "M_MMAP_THRESHOLD", "M_TRIM_THRESHOLD", "CachingAllocatorStats", "Tuning",
            "cache_large_blocks", "caching_allocator_stats", "cli_tuning", "keep_freed_memory",
-           "large_blocks_are_mapped", "release_cached_blocks"]
+           "large_blocks_are_mapped", "release_cached_blocks", "set_allocator"]
 
 ENV = "MSFNET_CAFFE_MALLOC"  # the command line's allocator: "cache" (unset), "mallopt" or "default"
 CHOICES = ("cache", "mallopt", "default")
@@ -170,7 +170,15 @@ def cli_tuning(environ=None) -> Tuning:
         own.append("GLIBC_TUNABLES")
     if own:
         return Tuning(False, {}, f"the environment sets {', '.join(own)}")
-    return keep_freed_memory() if choice == "mallopt" else cache_large_blocks()
+    return set_allocator(choice)
+
+
+def set_allocator(choice: str) -> Tuning | None:
+    """One of :data:`CHOICES`: ``cache`` :func:`cache_large_blocks`, ``mallopt`` :func:`keep_freed_memory`,
+    ``default`` nothing (None)."""
+    if choice not in CHOICES:
+        raise ValueError(f"set_allocator: expected one of {', '.join(CHOICES)}, got {choice!r}")
+    return {"cache": cache_large_blocks, "mallopt": keep_freed_memory}.get(choice, lambda: None)()
 
 
 class _Mallinfo2(ctypes.Structure):
