@@ -67,6 +67,7 @@ set(MSFNET_CAFFE_OPS_SOURCES
   csrc/cpu_kernels_avx512.cpp
   csrc/caching_allocator.cpp
   csrc/disparity_warp.cpp
+  csrc/few_output_conv.cpp
   csrc/register_ops.cpp
   csrc/solver_update.cpp
   csrc/solver_update_kernels.cpp

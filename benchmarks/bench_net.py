@@ -13,7 +13,12 @@ keep_freed_memory() instead, ``--malloc default``: torch's and glibc's defaults)
    the net (one line per layer, ``b_conv_1a, = L[5](b_image_left)``, the Net's in-place calls included), which is
    what a hand-written sequence of these modules would be. ``Net overhead`` = Net / direct - 1 (goal: under
    3 %), for the deploy forward and for the training forward + backward: the median of the per-round ratios of
-   --overhead-rounds interleaved rounds (ABBA order: Net, direct, direct, Net, ...).
+   --overhead-rounds interleaved rounds (ABBA order: Net, direct, direct, Net, ...). On a noisy machine single
+   passes vary by more than the goal, so the Net's own time is also measured inside each pass (noise cancels):
+   the pass's wall time less the time inside its layer modules' calls (a timer around each), the backward
+   (autograd's, on the graph the direct function builds too) and nothing else. That is the Net's bookkeeping
+   and ``net.loss()``, plus the timers' own cost (so an upper bound), as a share of the whole pass; the median
+   of --overhead-rounds passes per net.
 3. One forward + backward under ``torch.profiler``: the self CPU time of the msfnet_caffe operators
    (correlation1d, correlation1d_backward, disparity_warp, disparity_warp_backward) as a share of the wall
    time of the pass (goal: under 5 %).
@@ -202,6 +207,46 @@ def interleaved(old, new, rounds: int) -> dict:
             times += timed(fn, 1)
     ratios = [o / n for o, n in zip(old_times, new_times)]
     return {"old_s": old_times, "new_s": new_times, "round_ratios": ratios, "ratio": statistics.median(ratios)}
+
+
+def net_own_time(net: Net, feeds, grad_mode, training: bool, passes: int) -> dict:
+    """The Net's own time inside a pass, which the machine's noise cannot hide as it does a Net / direct ratio of
+    two passes: the pass's wall time less the time inside the layer modules' calls and (training) the backward.
+    The timers around each layer call count as the Net's, so the figure is an upper bound."""
+    inside = [0.0]
+    started: dict[int, float] = {}
+
+    def before(module, inputs):
+        started[id(module)] = time.perf_counter()
+
+    def after(module, inputs, output):
+        inside[0] += time.perf_counter() - started[id(module)]
+
+    handles = []
+    for layer in net.layers:
+        handles += [layer.register_forward_pre_hook(before), layer.register_forward_hook(after)]
+    own, totals = [], []
+    try:
+        for _ in range(passes):
+            net.zero_grad(set_to_none=True)
+            gc.collect()
+            inside[0] = 0.0
+            start = time.perf_counter()
+            with grad_mode():
+                net(**feeds)
+                loss = net.loss() if training else None
+            backward_start = time.perf_counter()
+            if training:
+                loss.backward()
+            end = time.perf_counter()
+            own.append(backward_start - start - inside[0])
+            totals.append(end - start)
+            net.blobs, net.blob_history = {}, {}
+    finally:
+        for handle in handles:
+            handle.remove()
+    shares = [o / t for o, t in zip(own, totals)]
+    return {"own_s": own, "pass_s": totals, "shares": shares, "share": statistics.median(shares)}
 
 
 def profile_pass(net: Net, feeds) -> dict:
@@ -504,6 +549,17 @@ def main() -> None:
               f"ratios, ABBA rounds; per round: {', '.join(f'{(r - 1) * 100:+.1f}' for r in measured['round_ratios'])}"
               f" %; load {load_average()}); goal < 3 %: {'met' if overhead < 0.03 else 'NOT met'}")
     results["net_overhead"] = overheads
+    own_times = {}
+    for label, net, net_feeds, grad_mode, training in (
+            ("deploy forward", deploy, deploy_feeds, new.grad_mode, False),
+            ("training forward + backward", train, feeds, torch.enable_grad, True)):
+        measured = net_own_time(net, net_feeds, grad_mode, training, overhead_rounds)
+        own_times[label] = measured
+        print(f"Net's own time inside the pass, {label}: {statistics.median(measured['own_s']) * 1e3:.2f} ms of "
+              f"{statistics.median(measured['pass_s']) * 1e3:.1f} ms, {measured['share'] * 100:.3f} % (median of "
+              f"{overhead_rounds} passes; bookkeeping, loss() and the timers); goal < 3 %: "
+              f"{'met' if measured['share'] < 0.03 else 'NOT met'}")
+    results["net_own_time"] = own_times
 
     profiled = profile_pass(train, feeds)
     share = sum(profiled["operators_s"].values()) / profiled["wall_s"]

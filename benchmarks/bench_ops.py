@@ -14,6 +14,9 @@ Runs, in one process and so under the same conditions:
    the reference and torch.nn.functional.grid_sample doing the same warp
    (forward + backward), and the C++ time against the memory-traffic floor
    given by the copy bandwidth measured here.
+4. The few-output convolution (float32, 3 x 3, pad 1): the C++ kernel against torch.nn.functional.conv2d
+   (oneDNN) at MSFNet's prediction sizes, forward and backward (input and weight gradients) separately, for
+   1 to 8 outputs over 97 channels; the ratio conv2d / C++ decides FEW_OUTPUTS_MAX.
 
 Each timing: one warm-up call, then the best (min) and median of --repeats
 calls, timed with time.perf_counter. Ratios use the min. Targets are printed
@@ -363,6 +366,42 @@ def bench_warp(repeats: int, copy_gbps: float, n=2, c=32, h=384, w=768, d_max=64
 
 # --------------------------------------------------------------------------- main
 
+def bench_few_output_conv(repeats: int, copy_gbps: float) -> tuple[dict, str]:
+    """The few-output convolution's kernel against F.conv2d, forward and backward (input + weight gradients)."""
+    forward_op, backward_op = torch.ops.msfnet_caffe.few_output_conv2d, torch.ops.msfnet_caffe.few_output_conv2d_backward
+    lines = [f"Few-output convolution, 3 x 3, pad 1, float32 (C++ kernel vs F.conv2d; ratio conv2d / C++; floor: "
+             f"bytes read and written / copy bandwidth {copy_gbps:.1f} GB/s)"]
+    results = {}
+    generator = torch.Generator().manual_seed(0)
+    for n, c, h, w, outputs in ((1, 97, 384, 768, 1), (2, 97, 128, 256, 1), (2, 32, 128, 256, 1),
+                                (1, 97, 384, 768, 2), (1, 97, 384, 768, 4), (1, 97, 384, 768, 8)):
+        x = torch.randn(n, c, h, w, generator=generator)
+        weight = torch.randn(outputs, c, 3, 3, generator=generator) * 0.1
+        bias = torch.zeros(outputs)
+        grad = torch.randn(n, outputs, h, w, generator=generator)
+        xr, wr = x.clone().requires_grad_(), weight.clone().requires_grad_()
+        ours_forward = bench(lambda: forward_op(x, weight, bias, [1, 1], [1, 1]), repeats)
+        ours_backward = bench(lambda: backward_op(grad, x, weight, [1, 1], [1, 1]), repeats)
+        onednn_forward = bench(lambda: F.conv2d(x, weight, bias, 1, 1), repeats)
+        output = F.conv2d(xr, wr, bias, 1, 1)
+        onednn_backward = bench(lambda: torch.autograd.grad(output, (xr, wr), grad, retain_graph=True), repeats)
+        floor_forward = (x.numel() + grad.numel()) * 4 / (copy_gbps * 1e9)
+        floor_backward = (2 * x.numel() + grad.numel()) * 4 / (copy_gbps * 1e9)
+        label = f"{n}x{c}x{h}x{w} -> {outputs}"
+        results[label] = {"cpp_forward": ours_forward, "cpp_backward": ours_backward,
+                          "conv2d_forward": onednn_forward, "conv2d_backward": onednn_backward,
+                          "floor_forward_s": floor_forward, "floor_backward_s": floor_backward}
+        lines.append(f"  {label:24s} forward  C++ {ours_forward['min_s'] * MS:7.2f} ms, conv2d "
+                     f"{onednn_forward['min_s'] * MS:7.2f} ms: {onednn_forward['min_s'] / ours_forward['min_s']:4.1f}x "
+                     f"(C++ {ours_forward['min_s'] / floor_forward:4.1f}x its floor)")
+        lines.append(f"  {'':24s} backward C++ {ours_backward['min_s'] * MS:7.2f} ms, conv2d "
+                     f"{onednn_backward['min_s'] * MS:7.2f} ms: "
+                     f"{onednn_backward['min_s'] / ours_backward['min_s']:4.1f}x "
+                     f"(C++ {ours_backward['min_s'] / floor_backward:4.1f}x its floor)")
+    lines.append(f"  the Convolution layer takes the kernel for num_output <= {ops.FEW_OUTPUTS_MAX}")
+    return results, "\n".join(lines)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -421,6 +460,10 @@ def main(argv=None) -> int:
     print(text)
     print()
 
+    few_output, text = bench_few_output_conv(repeats, cp["gbytes_per_s"])
+    print(text)
+    print()
+
     elapsed = time.perf_counter() - t_start
     targets = [
         ("correlation (a) reference/C++ >= 20x", corr["(a)"]["target_ratio_met"]),
@@ -437,7 +480,7 @@ def main(argv=None) -> int:
 
     if args.json:
         results = {"header": header, "matmul": mm, "copy": cp, "correlation": corr, "disparity_warp": warp,
-                   "targets": dict(targets), "elapsed_s": elapsed}
+                   "few_output_conv": few_output, "targets": dict(targets), "elapsed_s": elapsed}
         d = os.path.dirname(os.path.abspath(args.json))
         os.makedirs(d, exist_ok=True)
         with open(args.json, "w") as f:

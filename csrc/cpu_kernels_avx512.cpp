@@ -16,5 +16,8 @@ const Correlation1dKernelSet& correlation1d_kernels_avx512() {
 const DisparityWarpKernelSet& disparity_warp_kernels_avx512() {
   return isa_avx512::disparity_warp_kernel_set();
 }
+const FewOutputConvKernelSet& few_output_conv_kernels_avx512() {
+  return isa_avx512::few_output_conv_kernel_set();
+}
 }  // namespace msfnet_caffe
 #endif

@@ -11,4 +11,7 @@ const Correlation1dKernelSet& correlation1d_kernels_generic() {
 const DisparityWarpKernelSet& disparity_warp_kernels_generic() {
   return isa_generic::disparity_warp_kernel_set();
 }
+const FewOutputConvKernelSet& few_output_conv_kernels_generic() {
+  return isa_generic::few_output_conv_kernel_set();
+}
 }  // namespace msfnet_caffe

@@ -1,4 +1,4 @@
-// Body of cpu_kernels_<isa>.cpp: compiles the row kernels of both operators
+// Body of cpu_kernels_<isa>.cpp: compiles the row kernels of the operators
 // for one instruction set. The including file defines
 //   MSFNET_CAFFE_ISA_NAMESPACE  namespace of this copy (isa_generic, ...)
 //   MSFNET_CAFFE_VECTOR_BYTES   vector register width in bytes
@@ -10,6 +10,7 @@
 
 #include "correlation1d_kernels.h"
 #include "disparity_warp_kernels.h"
+#include "few_output_conv_kernels.h"
 
 #if defined(__x86_64__)
 #include <immintrin.h>  // before the target pragma: the streaming stores
@@ -30,6 +31,7 @@ MSFNET_CAFFE_PRAGMA(GCC target(MSFNET_CAFFE_ISA_TARGET))
 #include "kernel_support_impl.h"
 #include "correlation1d_kernels_impl.h"
 #include "disparity_warp_kernels_impl.h"
+#include "few_output_conv_kernels_impl.h"
 
 #if defined(MSFNET_CAFFE_ISA_TARGET)
 #if defined(__clang__)

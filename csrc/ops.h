@@ -6,6 +6,7 @@
 #include <ATen/core/Tensor.h>
 
 #include <cstdint>
+#include <optional>
 #include <string>
 #include <tuple>
 
@@ -44,6 +45,22 @@ std::tuple<at::Tensor, at::Tensor> disparity_warp_cpu(const at::Tensor& feature,
 std::tuple<at::Tensor, at::Tensor> disparity_warp_backward_cpu(
     const at::Tensor& grad_output, const at::Tensor& feature,
     const at::Tensor& disparity);
+
+// A 2-D convolution with few output channels: stride 1, one group, zero
+// padding (h, w), dilation (h, w); input (N, C, H, W), weight
+// (C_out, C, kH, kW), bias (C_out) or none. Returns the contiguous
+// (N, C_out, H + 2 pad_h - dil_h (kH - 1), W + 2 pad_w - dil_w (kW - 1))
+// output of torch.nn.functional.conv2d with the same arguments.
+at::Tensor few_output_conv2d_cpu(const at::Tensor& input, const at::Tensor& weight,
+                                 const std::optional<at::Tensor>& bias,
+                                 at::IntArrayRef padding, at::IntArrayRef dilation);
+
+// Gradients of few_output_conv2d_cpu's output with respect to input and
+// weight (contiguous, the shapes of input and weight); the bias gradient is
+// grad_output summed over (N, H, W), left to the caller.
+std::tuple<at::Tensor, at::Tensor> few_output_conv2d_backward_cpu(
+    const at::Tensor& grad_output, const at::Tensor& input, const at::Tensor& weight,
+    at::IntArrayRef padding, at::IntArrayRef dilation);
 
 // Caffe's ApplyUpdate for a list of learnable parameters, fused into one
 // pass over each and bit for bit the Python reference path's arithmetic

@@ -23,6 +23,12 @@ TORCH_LIBRARY(msfnet_caffe, m) {
       "disparity_warp_backward(Tensor grad_output, Tensor feature, Tensor disparity) "
       "-> (Tensor, Tensor)");
   m.def(
+      "few_output_conv2d(Tensor input, Tensor weight, Tensor? bias, int[2] padding, "
+      "int[2] dilation) -> Tensor");
+  m.def(
+      "few_output_conv2d_backward(Tensor grad_output, Tensor input, Tensor weight, "
+      "int[2] padding, int[2] dilation) -> (Tensor, Tensor)");
+  m.def(
       "solver_update_(Tensor(a!)[] weights, Tensor(b!)[] diffs, Tensor(c!)[] histories, "
       "Tensor(d!)[] histories2, str rule, str regularization, float diff_scale, "
       "float[] local_decays, float[] local_rates, float momentum, float momentum2, "
@@ -45,5 +51,7 @@ TORCH_LIBRARY_IMPL(msfnet_caffe, CPU, m) {
   m.impl("correlation1d_backward", &msfnet_caffe::correlation1d_backward_cpu);
   m.impl("disparity_warp", &msfnet_caffe::disparity_warp_cpu);
   m.impl("disparity_warp_backward", &msfnet_caffe::disparity_warp_backward_cpu);
+  m.impl("few_output_conv2d", &msfnet_caffe::few_output_conv2d_cpu);
+  m.impl("few_output_conv2d_backward", &msfnet_caffe::few_output_conv2d_backward_cpu);
   m.impl("solver_update_", &msfnet_caffe::solver_update_cpu);
 }

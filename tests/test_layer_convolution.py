@@ -296,3 +296,35 @@ def test_several_bottoms_accumulate_the_parameter_gradients():
     torch.testing.assert_close(bias.grad, torch.full((2,), 3.0 * 2 * 4 * 5))
     ga, = torch.autograd.grad(F.conv2d(a, weight, bias, stride=2, padding=1).sum(), a)
     torch.testing.assert_close(a.grad, ga)
+
+
+@pytest.mark.parametrize("body, shape, takes_operator", [
+    ("num_output: 1 kernel_size: 3 pad: 1", (2, 5, 7, 9), True),
+    ("num_output: 4 kernel_size: 3 dilation: 2", (1, 3, 9, 9), True),
+    ("num_output: 5 kernel_size: 3 pad: 1", (1, 3, 7, 9), False),
+    ("num_output: 2 kernel_size: 3 stride: 2", (1, 4, 7, 9), False),
+    ("num_output: 2 kernel_size: 3 group: 2", (1, 4, 7, 9), False),
+    ("num_output: 1 kernel_size: 3 bias_term: false", (1, 3, 5, 6, 7), False),  # 3-D
+])
+def test_few_outputs_take_the_operator_with_conv2d_results(body, shape, takes_operator, monkeypatch, generator):
+    import msfnet_caffe.layers.convolution as module
+
+    calls = []
+    operator = module.few_output_conv2d
+    monkeypatch.setattr(module, "few_output_conv2d", lambda *args: calls.append(1) or operator(*args))
+    layer = make_layer(body + ' weight_filler { type: "gaussian" std: 0.5 } bias_filler { type: "gaussian" }')
+    layer.setup([shape])
+    assert layer.few_outputs == takes_operator
+    x = torch.randn(shape, dtype=torch.float64, generator=generator, requires_grad=True)
+    layer.double()
+    (top,) = layer(x)
+    assert len(calls) == int(takes_operator)
+    conv = {4: F.conv2d, 5: F.conv3d}[len(shape)]
+    weight = layer.weight.detach().clone().requires_grad_()
+    expected = conv(x, weight, layer.bias, layer.stride, layer.pad, layer.dilation, layer.group)
+    torch.testing.assert_close(top, expected, rtol=1e-12, atol=1e-12)
+    grad = torch.randn(top.shape, dtype=torch.float64, generator=generator)
+    got = torch.autograd.grad(top, (x, layer.weight), grad)
+    want = torch.autograd.grad(expected, (x, weight), grad)
+    for one, other in zip(got, want):
+        torch.testing.assert_close(one, other, rtol=1e-12, atol=1e-12)

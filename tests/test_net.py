@@ -273,7 +273,13 @@ def test_in_place_writes_over_the_producers_tensor_but_never_a_feed():
     original = data.clone()
     seen = {}
     conv = net.layer("conv")
-    handle = conv.register_forward_hook(lambda module, bottoms, tops: seen.setdefault("conv", tops[0]))
+
+    def remember(key):
+        def hook(module, bottoms, tops):  # returns None: a hook's return value would replace the layer's tops
+            seen.setdefault(key, tops[0])
+        return hook
+
+    handle = conv.register_forward_hook(remember("conv"))
     with torch.no_grad():
         net(data=data)
     handle.remove()
@@ -283,7 +289,7 @@ def test_in_place_writes_over_the_producers_tensor_but_never_a_feed():
     for option in ({"in_place": False}, {"keep_history": True}):
         seen.clear()
         other = Net(IN_PLACE_NET, "TEST", seed=3, **option)
-        handle = other.layer("conv").register_forward_hook(lambda module, bottoms, tops: seen.setdefault("c", tops[0]))
+        handle = other.layer("conv").register_forward_hook(remember("c"))
         with torch.no_grad():
             other(data=data)
         handle.remove()

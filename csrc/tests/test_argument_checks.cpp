@@ -207,6 +207,44 @@ TEST(empty_batch_is_valid) {
   EXPECT_EQ(std::get<1>(grads).abs().sum().item<double>(), 0.0);
 }
 
+// The few-output convolution: every check fires before any kernel runs.
+TEST(few_output_conv2d_checks) {
+  using msfnet_caffe::few_output_conv2d_backward_cpu;
+  using msfnet_caffe::few_output_conv2d_cpu;
+  const at::Tensor x = t({1, 3, 4, 8}), w = t({1, 3, 3, 3});
+  const std::vector<int64_t> one{1, 1}, zero{0, 0};
+  EXPECT_EQ(few_output_conv2d_cpu(x, w, std::nullopt, one, one).size(3), 8);
+  EXPECT_THROWS(few_output_conv2d_cpu(t({3, 4, 8}), w, std::nullopt, one, one), c10::ValueError,
+                "few_output_conv2d", "input", "4-D");
+  EXPECT_THROWS(few_output_conv2d_cpu(x, t({3, 3, 3}), std::nullopt, one, one), c10::ValueError,
+                "weight", "4-D");
+  EXPECT_THROWS(few_output_conv2d_cpu(x, at::Tensor(), std::nullopt, one, one), c10::ValueError,
+                "weight", "4-D");
+  EXPECT_THROWS(few_output_conv2d_cpu(x, t({1, 2, 3, 3}), std::nullopt, one, one), c10::ValueError,
+                "takes 2 input channels", "has 3");
+  EXPECT_THROWS(few_output_conv2d_cpu(x, t({0, 3, 3, 3}), std::nullopt, one, one), c10::ValueError,
+                "at least one output channel");
+  EXPECT_THROWS(few_output_conv2d_cpu(x, w, std::nullopt, std::vector<int64_t>{-1, 1}, one),
+                c10::ValueError, "padding must be >= 0");
+  EXPECT_THROWS(few_output_conv2d_cpu(x, w, std::nullopt, one, std::vector<int64_t>{1, 0}),
+                c10::ValueError, "dilation must be >= 1");
+  EXPECT_THROWS(few_output_conv2d_cpu(x, w, std::nullopt, std::vector<int64_t>{1}, one),
+                c10::ValueError, "2 values");
+  EXPECT_THROWS(few_output_conv2d_cpu(t({1, 3, 2, 8}), t({1, 3, 5, 3}), std::nullopt, zero, one),
+                c10::ValueError, "larger than the padded input");
+  EXPECT_THROWS(few_output_conv2d_cpu(x, w, t({2}), one, one), c10::ValueError, "bias",
+                "shape [1]");
+  EXPECT_THROWS(few_output_conv2d_cpu(t({1, 3, 4, 8}, at::kInt), t({1, 3, 3, 3}, at::kInt),
+                                      std::nullopt, one, one),
+                c10::TypeError, "input", "float32 or float64");
+  EXPECT_THROWS(few_output_conv2d_cpu(x, t({1, 3, 3, 3}, at::kDouble), std::nullopt, one, one),
+                c10::TypeError, "weight", "dtype");
+  EXPECT_THROWS(few_output_conv2d_backward_cpu(t({1, 1, 4, 7}), x, w, one, one), c10::ValueError,
+                "grad_output", "output's shape");
+  EXPECT_THROWS(few_output_conv2d_backward_cpu(t({1, 1, 4, 8}, at::kDouble), x, w, one, one),
+                c10::TypeError, "grad_output", "dtype");
+}
+
 // Both exception types are c10::Error subclasses (what Python-facing code
 // and generic C++ callers catch).
 TEST(exception_hierarchy) {

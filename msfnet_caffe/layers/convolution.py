@@ -1,13 +1,17 @@
 """Caffe's Convolution layer (BVLC ``conv_layer.cpp``; the shared parameter reading and shapes are
 :class:`~msfnet_caffe.layers.base_conv.BaseConvolutionLayer`). The arithmetic is
-``torch.nn.functional.conv{1,2,3}d``; Caffe's im2col + GEMM gives the same sums in another order (float32
-rounding differences only)."""
+``torch.nn.functional.conv{1,2,3}d``, or on the CPU, for a 2-D convolution with stride 1, one group and at most
+``FEW_OUTPUTS_MAX`` outputs (MSFNet's disparity predictions), the ``few_output_conv2d`` operator, which computes
+the same and is 4 to 6 times faster there than oneDNN's kernels; Caffe's im2col + GEMM gives the same sums in
+another order (float32 rounding differences only)."""
 from __future__ import annotations
 
 from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
+
+from msfnet_caffe.ops import FEW_OUTPUTS_MAX, few_output_conv2d
 
 from .base_conv import BaseConvolutionLayer
 from .registry import register_layer
@@ -51,5 +55,13 @@ class ConvolutionLayer(BaseConvolutionLayer):
             dims.append((size + 2 * p - extent) // s + 1)
         return tuple(dims)
 
+    @property
+    def few_outputs(self) -> bool:
+        """Whether the CPU forward takes the few-output operator (same results, another summation order)."""
+        return (self.num_spatial == 2 and self.group == 1 and self.num_output <= FEW_OUTPUTS_MAX
+                and all(s == 1 for s in self.stride))
+
     def _convolve(self, x: torch.Tensor) -> torch.Tensor:
+        if x.device.type == "cpu" and x.dtype in (torch.float32, torch.float64) and self.few_outputs:
+            return few_output_conv2d(x, self.weight, self.bias, self.pad, self.dilation)
         return _CONV[self.num_spatial](x, self.weight, self.bias, self.stride, self.pad, self.dilation, self.group)

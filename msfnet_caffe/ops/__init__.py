@@ -1,11 +1,13 @@
-"""msfnet-caffe's custom operators: Correlation1D, the disparity warp and the solver's fused update.
+"""msfnet-caffe's custom operators: Correlation1D, the disparity warp, the few-output convolution and the
+solver's fused update.
 
 Importing this package loads the C++ operator library (``_library``) and then
 registers, from Python, what PyTorch expects there: fake kernels, autograd
 formulas and the pure-PyTorch references as CUDA kernels.
 """
-from . import _library, correlation, solver_update, warp
+from . import _library, correlation, few_output_conv, solver_update, warp
 from .correlation import correlation1d, correlation1d_with
+from .few_output_conv import FEW_OUTPUTS_MAX, few_output_conv2d
 from .reference import (
     correlation1d_backward_reference,
     correlation1d_reference,
@@ -26,6 +28,7 @@ from .warp import disparity_warp
 _library.load_library()
 correlation.register()
 warp.register()
+few_output_conv.register()
 solver_update.register()
 
 
@@ -43,6 +46,7 @@ __all__ = [
     "Correlation1DParams",
     "Correlation1dGeometry",
     "CorrelationType",
+    "FEW_OUTPUTS_MAX",
     "correlation1d",
     "correlation1d_with",
     "correlation1d_backward_reference",
@@ -51,6 +55,7 @@ __all__ = [
     "disparity_warp",
     "disparity_warp_backward_reference",
     "disparity_warp_reference",
+    "few_output_conv2d",
     "fused_update_applies",
     "solver_update_",
 ]
