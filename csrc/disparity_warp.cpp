@@ -54,11 +54,6 @@ const DisparityWarpKernelSet& select_kernels() {
   }
 }
 
-// The kernels index rows directly: give them unit stride along x.
-at::Tensor unit_x_stride(const at::Tensor& t) {
-  return t.stride(3) == 1 ? t : t.contiguous();
-}
-
 }  // namespace
 
 std::tuple<at::Tensor, at::Tensor> disparity_warp_cpu(const at::Tensor& feature_in,

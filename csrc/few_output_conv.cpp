@@ -91,11 +91,6 @@ const FewOutputConvKernelSet& select_kernels() {
   }
 }
 
-// The kernels copy input rows directly: give them unit stride along x.
-at::Tensor unit_x_stride(const at::Tensor& t) {
-  return t.stride(3) == 1 ? t : t.contiguous();
-}
-
 }  // namespace
 
 at::Tensor few_output_conv2d_cpu(const at::Tensor& input_in, const at::Tensor& weight_in,
