@@ -383,6 +383,9 @@ def run_demo(*, iterations: int | None = None, pairs: int = 40, stream: TextIO |
                    snapshot=snapshot, progress=progress, quiet=True, stream=stream, gpu="cpu",
                    callbacks=callbacks, signals=signals)
     seconds = time.perf_counter() - start
+    # Its data workers go now: the learning curve's callback refers back to the solver, so nothing would free it
+    # before interpreter exit, where joining the workers (which ignore SIGTERM) would wait for ever.
+    solver.close()
     trained = Path(f"{spec.snapshot_prefix}_iter_{solver.iter}.caffemodel")
     if signals.stopped_by is not None:
         _say(stream, f"training stopped by {signals.stopped_by.name} at iteration {solver.iter}; snapshot {trained}; "

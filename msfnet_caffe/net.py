@@ -360,6 +360,13 @@ class Net(nn.Module):
         """The blob names Caffe's inserted Split layers would have (see the module docstring)."""
         return list(self._split_names.values())
 
+    def close(self) -> None:
+        """Releases what the layers keep running between passes (:meth:`Layer.close`: the data layers' worker
+        processes). Call it when done with a net whose data layers load with workers: the workers leave with
+        their owner, but not before interpreter exit, where multiprocessing's joining them can wait for ever."""
+        for layer in self.layers:
+            layer.close()
+
     def learnable_params(self) -> list[ParamInfo]:
         """The parameters the solver updates (shared ones once, with their owner's multipliers)."""
         return list(self._param_infos)

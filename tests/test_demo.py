@@ -158,6 +158,25 @@ def test_sigterm_during_the_demo_s_training_snapshots_and_ends_it(fast_demo):
         assert (fast_demo / "snapshots" / f"tiny_iter_{stop}.{suffix}").is_file()
 
 
+def test_sigterm_to_a_demo_with_data_workers_ends_it(fast_demo):
+    # The signal reaches the demo alone (as `kill PID` sends it); its workers ignore SIGTERM (it is the owner's
+    # to act on), so the demo must stop them itself: left to the exit handlers, multiprocessing's terminate-and-join
+    # of its children never returned.
+    (fast_demo / "tiny_train.prototxt").write_text(TINY_TRAIN.replace("num_workers: 0", "num_workers: 1"))
+    (fast_demo / "tiny_solver.prototxt").write_text(TINY_SOLVER.replace("max_iter: 9", "max_iter: 1000000"))
+    # The workers' fork server imports the main module: the launcher runs the demo under a main guard.
+    launcher = LAUNCHER.format(data=TINY_DATA).replace('sys.exit(main(["demo"]))',
+                                                        'if __name__ == "__main__":\n    sys.exit(main(["demo", "--evaluate-every", "3"]))')
+    (fast_demo / "launch_demo.py").write_text(launcher)
+    with Command(["launch_demo"], cwd=fast_demo) as run:
+        run.wait_for(r"^\[demo\] measured \d+\.\d\d s per iteration")
+        run.process.send_signal(signal.SIGTERM)
+        run.wait_for(r"^\[demo\] training stopped by SIGTERM at iteration \d+")
+        output = run.rest(timeout=60)
+        assert run.process.returncode == 128 + signal.SIGTERM
+    assert "Traceback" not in output
+
+
 def test_a_set_made_with_other_arguments_is_regenerated_with_the_demo_s(fast_demo, monkeypatch):
     stream = io.StringIO()
     wanted = {**TINY_DATA, "max_disparity": 24, "test": 2}

@@ -249,6 +249,10 @@ class Layer(nn.Module):
         losses, ...); :class:`ElementwiseLayer` counts the elements of the tops."""
         return 0
 
+    def close(self) -> None:
+        """Releases what the layer keeps running between passes (a data layer's worker processes; its next pass
+        starts them again). Most layers hold nothing, and this does nothing."""
+
     def describe(self) -> list[str]:
         """The layer's main parameters as short lines (the node label of ``msfnet-caffe draw``); default none."""
         return []

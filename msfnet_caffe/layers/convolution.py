@@ -2,7 +2,7 @@
 :class:`~msfnet_caffe.layers.base_conv.BaseConvolutionLayer`). The arithmetic is
 ``torch.nn.functional.conv{1,2,3}d``, or on the CPU, for a 2-D convolution with stride 1, one group and at most
 ``FEW_OUTPUTS_MAX`` outputs (MSFNet's disparity predictions), the ``few_output_conv2d`` operator, which computes
-the same and is 4 to 6 times faster there than oneDNN's kernels; Caffe's im2col + GEMM gives the same sums in
+the same and is 3 to 7 times faster there than oneDNN's kernels; Caffe's im2col + GEMM gives the same sums in
 another order (float32 rounding differences only)."""
 from __future__ import annotations
 

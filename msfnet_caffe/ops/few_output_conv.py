@@ -5,7 +5,7 @@ kernel (``csrc/few_output_conv.cpp``), its argument checks and fake kernel, its 
 It computes exactly what ``F.conv2d(input, weight, bias, stride=1, padding, dilation, groups=1)`` computes,
 with another summation order (float rounding differences only). oneDNN's kernels are slow for a handful of
 output channels (MSFNet's disparity predictions: one output over 32 to 1025 channels at up to full
-resolution): they ran 4 to 6 times slower than this one's single pass over the input. The Convolution layer
+resolution): they ran 3 to 7 times slower than this one's single pass over the input. The Convolution layer
 takes it for ``num_output <= FEW_OUTPUTS_MAX`` (see ``layers/convolution.py``).
 """
 from __future__ import annotations

@@ -335,6 +335,11 @@ class Solver:
             self.smoothed_loss = f32(self.smoothed_loss + f32(loss - self._losses[index]) / f32(average_loss))
             self._losses[index] = loss
 
+    def close(self) -> None:
+        """:meth:`Net.close` on the training net and every test net (their data layers' workers)."""
+        for net in [self.net, *self.test_nets]:
+            net.close()
+
     def step(self, iters: int) -> None:
         """Caffe's Solver::Step: ``iters`` iterations (fewer when stopped)."""
         p = self.spec.params
