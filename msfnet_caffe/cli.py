@@ -275,8 +275,8 @@ def _add_demo_command(commands) -> None:
                                description="Generate data/synthetic if needed, train MSFNet with "
                                            "prototxt/solver_synthetic.prototxt on the CPU, then print EPE and >3px "
                                            "on held-out pairs for the trained net, the untrained net and OpenCV's "
-                                           "StereoSGBM. Run from the repository root. It takes about 9.5 min on an "
-                                           "AVX2 AMD EPYC with a 125 GFLOP/s float32 matmul; after a few training "
+                                           "StereoSGBM. Run from the repository root. It takes about 5 min on an "
+                                           "AVX2 AMD EPYC with a 190 GFLOP/s float32 matmul; after a few training "
                                            "iterations it "
                                            "prints the time per iteration measured and the training time that "
                                            "projects.")

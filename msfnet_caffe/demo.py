@@ -1,7 +1,7 @@
 """The main job, ``msfnet-caffe demo``: train MSFNet on the synthetic set on the CPU, then evaluate the trained
 snapshot on held-out synthetic pairs next to the untrained network and OpenCV's StereoSGBM.
 
-It takes about 9.5 min on a 2-core AVX2 AMD EPYC with a 125 GFLOP/s float32 matmul: the time is the CPU's. So the demo first prints this machine (CPU model,
+It takes about 5 min on a 2-core AVX2 AMD EPYC with a 190 GFLOP/s float32 matmul: the time is the CPU's. So the demo first prints this machine (CPU model,
 instruction set, matmul rate measured there and then) and, after the first few training iterations, the time
 per iteration it measured and the training time that projects (:class:`TrainingProjection`).
 
@@ -60,10 +60,10 @@ DATA = Path("data/synthetic")
 DATA_ARGUMENTS = {"train": 400, "test": 40, "height": 128, "width": 256, "seed": 0, "max_disparity": 32}
 
 
-# The whole demo's duration where it was measured (README, "The main job"), as (machine, minutes): its training
-# there at 1.15 s per iteration (a quiet stretch of a `--iterations 4000` run, data loading included) for 400
-# iterations, plus about 1.5 min to generate the set and evaluate.
-MEASURED_DURATIONS = (("an AVX2 AMD EPYC with a 125 GFLOP/s matmul", 9.5),)
+# The whole demo's duration where it was measured (README, "The main job"), as (machine, minutes): one whole run,
+# 302 s wall, its training 266 s (0.66 s per iteration, data loading included) and 36 s to generate the set and
+# evaluate.
+MEASURED_DURATIONS = (("an AVX2 AMD EPYC with a 190 GFLOP/s matmul", 5.0),)
 # Iterations measured before the projection: the first is left out (one-off costs: workers, first-touch memory).
 PROJECTION_AFTER = 5
 

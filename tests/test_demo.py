@@ -109,7 +109,7 @@ def test_fast_demo_announces_projects_and_shows_the_evaluation_progress(fast_dem
     lines = stream.getvalue().splitlines()
     machine = next(line for line in lines if line.startswith("[demo] this machine: "))
     assert re.search(r", (AVX-512|AVX2|AVX|SSE4\.2|baseline) \(kernels: \w+\), .*float32 matmul \d+ GFLOP/s", machine)
-    assert any(line.startswith("[demo] the whole demo takes about 9.5 min on an AVX2 AMD EPYC with a 125 GFLOP/s "
+    assert any(line.startswith("[demo] the whole demo takes about 5 min on an AVX2 AMD EPYC with a 190 GFLOP/s "
                                "matmul; the time per iteration measured here") for line in lines)
     assert sum(bool(PROJECTION.match(line)) for line in lines) == 1, lines
     bars = [index for index, line in enumerate(lines) if BAR.match(line)]
