@@ -57,6 +57,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import functools
 import gc
 import json
@@ -209,42 +210,49 @@ def interleaved(old, new, rounds: int) -> dict:
     return {"old_s": old_times, "new_s": new_times, "round_ratios": ratios, "ratio": statistics.median(ratios)}
 
 
-def net_own_time(net: Net, feeds, grad_mode, training: bool, passes: int) -> dict:
-    """The Net's own time inside a pass, which the machine's noise cannot hide as it does a Net / direct ratio of
-    two passes: the pass's wall time less the time inside the layer modules' calls and (training) the backward.
-    The timers around each layer call count as the Net's, so the figure is an upper bound."""
-    inside = [0.0]
+@contextlib.contextmanager
+def layer_call_times(net: Net):
+    """While open, every layer call's time (the run's CLOCK, a hook pair around the call) is added to the yielded
+    Counter under its layer type."""
+    totals: collections.Counter = collections.Counter()
     started: dict[int, float] = {}
 
     def before(module, inputs):
-        started[id(module)] = time.perf_counter()
+        started[id(module)] = CLOCK()
 
     def after(module, inputs, output):
-        inside[0] += time.perf_counter() - started[id(module)]
+        totals[module.spec.type] += CLOCK() - started[id(module)]
 
     handles = []
     for layer in net.layers:
         handles += [layer.register_forward_pre_hook(before), layer.register_forward_hook(after)]
-    own, totals = [], []
     try:
-        for _ in range(passes):
-            net.zero_grad(set_to_none=True)
-            gc.collect()
-            inside[0] = 0.0
-            start = time.perf_counter()
-            with grad_mode():
-                net(**feeds)
-                loss = net.loss() if training else None
-            backward_start = time.perf_counter()
-            if training:
-                loss.backward()
-            end = time.perf_counter()
-            own.append(backward_start - start - inside[0])
-            totals.append(end - start)
-            net.blobs, net.blob_history = {}, {}
+        yield totals
     finally:
         for handle in handles:
             handle.remove()
+
+
+def net_own_time(net: Net, feeds, grad_mode, training: bool, passes: int) -> dict:
+    """The Net's own time inside a pass, which the machine's noise cannot hide as it does a Net / direct ratio of
+    two passes: the pass's time less the time inside the layer modules' calls and (training) the backward.
+    The timers around each layer call count as the Net's, so the figure is an upper bound."""
+    own, totals = [], []
+    for _ in range(passes):
+        net.zero_grad(set_to_none=True)
+        gc.collect()
+        with layer_call_times(net) as inside:
+            start = CLOCK()
+            with grad_mode():
+                net(**feeds)
+                loss = net.loss() if training else None
+            backward_start = CLOCK()
+        if training:
+            loss.backward()
+        end = CLOCK()
+        own.append(backward_start - start - sum(inside.values()))
+        totals.append(end - start)
+        net.blobs, net.blob_history = {}, {}
     shares = [o / t for o, t in zip(own, totals)]
     return {"own_s": own, "pass_s": totals, "shares": shares, "share": statistics.median(shares)}
 
@@ -264,24 +272,10 @@ def profile_pass(net: Net, feeds) -> dict:
 
 
 def layer_type_times(net: Net, feeds, path: Path) -> dict[str, float]:
-    """Forward time per layer type (one pass, each layer timed with perf_counter around its call)."""
-    totals: collections.Counter = collections.Counter()
-    started: dict[int, float] = {}
-
-    def before(module, inputs):
-        started[id(module)] = CLOCK()
-
-    def after(module, inputs, output):
-        totals[module.spec.type] += CLOCK() - started[id(module)]
-
-    handles = []
-    for layer in net.layers:
-        handles += [layer.register_forward_pre_hook(before), layer.register_forward_hook(after)]
+    """Forward time per layer type (one pass, each layer timed around its call)."""
     path.install(net)
-    with path.grad_mode():
+    with layer_call_times(net) as totals, path.grad_mode():
         net(**feeds)
-    for handle in handles:
-        handle.remove()
     return dict(totals.most_common())
 
 

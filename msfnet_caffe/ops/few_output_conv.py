@@ -17,6 +17,7 @@ import torch.nn.functional as F
 
 from ._checks import check_floating, check_nchw, check_same_kind, shape_str
 from ._library import register_python_side
+from .shapes import check_grad_output
 
 OP_NAME = "few_output_conv2d"
 _OP = "msfnet_caffe::few_output_conv2d"
@@ -71,11 +72,7 @@ def _check_bias(input: torch.Tensor, bias: torch.Tensor | None, c_out: int) -> N
 
 
 def _check_grad_output(grad_output: torch.Tensor, input: torch.Tensor, expected: tuple[int, ...]) -> None:
-    check_nchw(OP_NAME, "grad_output", grad_output)
-    check_same_kind(OP_NAME, "input", input, "grad_output", grad_output)
-    if tuple(grad_output.shape) != expected:
-        raise ValueError(f"{OP_NAME}: grad_output must have the output's shape [{', '.join(map(str, expected))}], "
-                         f"got {shape_str(grad_output)}")
+    check_grad_output(OP_NAME, grad_output, input, "input", expected, "the output's shape")
 
 
 def few_output_conv2d(input: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None,
