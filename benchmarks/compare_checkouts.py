@@ -3,18 +3,22 @@
 that both see the same machine: the ratio of their medians is the speed-up of one tree over the other.
 
     git worktree add /tmp/old <commit> && (cd /tmp/old && python setup.py build_ext --inplace)
-    python benchmarks/compare_checkouts.py /tmp/old . [--rounds 3] -- benchmarks/bench_train.py --iterations 2
+    python benchmarks/compare_checkouts.py /tmp/old . [--rounds 3] [--new-args "--update fused"] \
+        -- benchmarks/bench_train.py --iterations 2
 
 Each round runs the command once in each tree (alternating which goes first) with that tree first on
 ``PYTHONPATH`` and the tree as the current directory, and reads every ``<number> s per iteration`` figure (or,
 with ``--pattern``, the first group of another regular expression) from its output: the first one found per run
-is the run's figure. Prints the machine header once, each run's figure, the medians and old / new.
+is the run's figure. ``--new-args`` adds arguments (split as a shell would) to NEW's runs only: options that the
+old tree's benchmark does not have, such as ``bench_train.py --update fused``, the command's own update path (the
+old tree has no other). Prints the machine header once, each run's figure, the medians and old / new.
 """
 from __future__ import annotations
 
 import argparse
 import os
 import re
+import shlex
 import statistics
 import subprocess
 import sys
@@ -38,13 +42,15 @@ def run(tree: Path, command: list[str], pattern: re.Pattern) -> tuple[float, str
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                     usage="%(prog)s OLD NEW [--rounds R] [--pattern RE] -- BENCHMARK [ARGS]")
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0],
+        usage="%(prog)s OLD NEW [--rounds R] [--pattern RE] [--new-args ARGS] -- BENCHMARK [ARGS]")
     parser.add_argument("old", type=Path, help="the baseline checkout")
     parser.add_argument("new", type=Path, help="the checkout compared with it")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--pattern", default=DEFAULT_PATTERN, help="a regular expression whose first group is the "
                                                                    "figure (default: seconds per iteration)")
+    parser.add_argument("--new-args", default="", help="arguments added to NEW's runs only (shell-split)")
     argv = sys.argv[1:]
     if "--" not in argv or argv.index("--") == len(argv) - 1:
         parser.error("give the benchmark to run after --")
@@ -57,7 +63,8 @@ def main() -> int:
     for round_index in range(args.rounds):
         order = ["old", "new"] if round_index % 2 == 0 else ["new", "old"]
         for name in order:
-            figure, peak = run(trees[name], command, pattern)
+            extra = shlex.split(args.new_args) if name == "new" else []
+            figure, peak = run(trees[name], command + extra, pattern)
             figures[name].append(figure)
             print(f"round {round_index + 1} {name} ({trees[name]}): {figure:g} (peak memory {peak} GiB)", flush=True)
     old, new = statistics.median(figures["old"]), statistics.median(figures["new"])

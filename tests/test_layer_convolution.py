@@ -7,7 +7,7 @@ import torch
 import torch.nn.functional as F
 from golden import check_single_layer_case, layer_cases_of
 
-import msfnet_caffe.layers.convolution  # registers Convolution
+import msfnet_caffe.layers.convolution as convolution_module  # registers Convolution
 import msfnet_caffe.layers.deconvolution  # noqa: F401  (registers Deconvolution)
 from msfnet_caffe.layers.base import LayerError
 from msfnet_caffe.layers.base_conv import CONVOLUTION_PARAMETER
@@ -40,8 +40,13 @@ def test_golden_cases_exist():
     assert {"conv_k3s1p1", "conv_asym", "conv_group2", "conv_dilation2", "conv_nobias"} <= names
 
 
+@pytest.mark.parametrize("path", ["chosen", "torch"])
 @pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
-def test_golden_case(case):
+def test_golden_case(case, path, monkeypatch):
+    """Each case on the path the layer picks for its shapes (Caffe's im2col + GEMM for the cases with one group
+    and more than a few outputs), and again with im2col + GEMM switched off."""
+    if path == "torch":
+        monkeypatch.setattr(convolution_module, "GEMM_COLUMNS_MAX", -1)
     check_single_layer_case(case)
 
 
@@ -327,4 +332,34 @@ def test_few_outputs_take_the_operator_with_conv2d_results(body, shape, takes_op
     got = torch.autograd.grad(top, (x, layer.weight), grad)
     want = torch.autograd.grad(expected, (x, weight), grad)
     for one, other in zip(got, want):
+        torch.testing.assert_close(one, other, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("body, shape, takes_im2col", [
+    ("num_output: 8 kernel_size: 3 pad: 1", (2, 4, 8, 16), True),  # 256 output pixels in the batch
+    ("num_output: 8 kernel_size: 3 pad: 1", (2, 4, 8, 17), False),  # 272
+    ("num_output: 8 kernel_size: 3 stride: 2 pad: 1", (1, 4, 31, 31), True),  # 16 x 16 out
+    ("num_output: 2 kernel_size: 3 stride: 2", (1, 4, 7, 9), True),  # few outputs but strided
+    ("num_output: 2 kernel_size: 3", (1, 4, 7, 9), False),  # the few-output operator
+    ("num_output: 6 kernel_size: 3 group: 2", (1, 4, 7, 9), False),
+    ("num_output: 6 kernel_size: 3", (1, 3, 5, 6, 7), False),  # 3-D
+])
+def test_few_output_pixels_take_im2col_gemm_with_conv_results(body, shape, takes_im2col, monkeypatch, generator):
+    calls = []
+    operator = convolution_module.im2col_conv2d
+    monkeypatch.setattr(convolution_module, "im2col_conv2d", lambda *args: calls.append(1) or operator(*args))
+    layer = make_layer(body + ' weight_filler { type: "gaussian" std: 0.5 } bias_filler { type: "gaussian" }')
+    layer.setup([shape])
+    assert layer.takes_im2col_gemm(shape) == takes_im2col
+    layer.double()
+    x = torch.randn(shape, dtype=torch.float64, generator=generator, requires_grad=True)
+    (top,) = layer(x)
+    assert len(calls) == int(takes_im2col)
+    conv = {4: F.conv2d, 5: F.conv3d}[len(shape)]
+    weight = layer.weight.detach().clone().requires_grad_()
+    expected = conv(x, weight, layer.bias, layer.stride, layer.pad, layer.dilation, layer.group)
+    torch.testing.assert_close(top, expected, rtol=1e-12, atol=1e-12)
+    grad = torch.randn(top.shape, dtype=torch.float64, generator=generator)
+    for one, other in zip(torch.autograd.grad(top, (x, layer.weight), grad),
+                          torch.autograd.grad(expected, (x, weight), grad)):
         torch.testing.assert_close(one, other, rtol=1e-12, atol=1e-12)

@@ -7,7 +7,7 @@ import torch.nn.functional as F
 from golden import check_single_layer_case, layer_cases_of
 
 import msfnet_caffe.layers.convolution  # registers Convolution
-import msfnet_caffe.layers.deconvolution  # noqa: F401  (registers Deconvolution)
+import msfnet_caffe.layers.deconvolution as deconvolution_module  # registers Deconvolution
 from msfnet_caffe.layers.base import LayerError
 from msfnet_caffe.layers.deconvolution import DeconvolutionLayer
 from msfnet_caffe.layers.registry import build_layer, layer_class
@@ -28,8 +28,13 @@ def test_golden_cases_exist():
     assert {"deconv_k4s2p1", "deconv_k8s4p2", "deconv_k4s4p0", "deconv_bilinear_group"} <= {c.name for c in CASES}
 
 
+@pytest.mark.parametrize("path", ["chosen", "torch"])
 @pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
-def test_golden_case(case):
+def test_golden_case(case, path, monkeypatch):
+    """Each case on the path the layer picks for its shapes (Caffe's GEMM + col2im for the cases with one
+    group), and on torch's with that path switched off."""
+    if path == "torch":
+        monkeypatch.setattr(deconvolution_module, "GEMM_COLUMNS_MAX", -1)
     check_single_layer_case(case)
 
 
@@ -131,3 +136,34 @@ def test_several_bottoms_share_the_weights_and_accumulate_their_gradients():
     wb, = torch.autograd.grad(F.conv_transpose2d(b, weight, None, stride=2, padding=1).sum(), weight)
     torch.testing.assert_close(weight.grad, wa + 2 * wb)
     torch.testing.assert_close(bias.grad, torch.full((2,), 3.0 * 8 * 10))
+
+
+@pytest.mark.parametrize("body, shape, takes_im2col", [
+    ("num_output: 8 kernel_size: 4 stride: 2 pad: 1", (2, 4, 8, 16), True),  # 256 input pixels in the batch
+    ("num_output: 8 kernel_size: 4 stride: 2 pad: 1", (2, 4, 8, 17), False),  # 272
+    ("num_output: 3 kernel_size: 8 stride: 4 pad: 2", (1, 5, 3, 4), True),
+    ("num_output: 1 kernel_size: 4 stride: 2 pad: 1", (1, 1, 4, 8), True),  # a disparity's upsampling
+    ("num_output: 4 kernel_size: 4 stride: 2 pad: 1 group: 4", (1, 4, 4, 8), False),
+    ("num_output: 2 kernel_size: 3 stride: 2", (1, 3, 2, 3, 3), False),  # 3-D
+])
+def test_few_input_pixels_take_gemm_col2im_with_conv_transpose_results(body, shape, takes_im2col, monkeypatch,
+                                                                       generator):
+    calls = []
+    operator = deconvolution_module.im2col_conv_transpose2d
+    monkeypatch.setattr(deconvolution_module, "im2col_conv_transpose2d",
+                        lambda *args: calls.append(1) or operator(*args))
+    layer = make_layer(body + ' weight_filler { type: "gaussian" std: 0.5 } bias_filler { type: "gaussian" }')
+    layer.setup([shape])
+    assert layer.takes_im2col_gemm(shape) == takes_im2col
+    layer.double()
+    x = torch.randn(shape, dtype=torch.float64, generator=generator, requires_grad=True)
+    (top,) = layer(x)
+    assert len(calls) == int(takes_im2col)
+    conv = {4: F.conv_transpose2d, 5: F.conv_transpose3d}[len(shape)]
+    weight = layer.weight.detach().clone().requires_grad_()
+    expected = conv(x, weight, layer.bias, layer.stride, layer.pad, 0, layer.group, layer.dilation)
+    torch.testing.assert_close(top, expected, rtol=1e-12, atol=1e-12)
+    grad = torch.randn(top.shape, dtype=torch.float64, generator=generator)
+    for one, other in zip(torch.autograd.grad(top, (x, layer.weight), grad),
+                          torch.autograd.grad(expected, (x, weight), grad)):
+        torch.testing.assert_close(one, other, rtol=1e-12, atol=1e-12)

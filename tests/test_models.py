@@ -357,3 +357,23 @@ def test_solvers_name_a_net_that_builds(solver, data_tree, monkeypatch):
     phase, level, stages = spec.train_net.net_state(spec.train_net.load())
     net = Net(spec.train_net.load(), phase, level=level, stages=stages)
     assert net.name == "msfnet" and net.loss_weights and net.layer_names[0] == "data_train"
+
+
+def test_msfnets_deep_levels_take_im2col_gemm_at_the_demo_size():
+    """At batch 2 x 128 x 256 the 2 x 4 to 8 x 16 levels (at most GEMM_COLUMNS_MAX output pixels of a
+    Convolution, input pixels of a Deconvolution, in the batch) take Caffe's im2col + GEMM; the rest stays on
+    oneDNN or the few-output operator."""
+    from msfnet_caffe.layers.base_conv import BaseConvolutionLayer
+    from msfnet_caffe.ops import GEMM_COLUMNS_MAX
+
+    net = build("msfnet_train.prototxt", batch=2, height=128, width=256)
+    taking = set()
+    for name, layer in zip(net.layer_names, net.layers):
+        if isinstance(layer, BaseConvolutionLayer):
+            bottom, top = net.blob_shapes[layer.spec.bottoms[0]], net.blob_shapes[layer.spec.tops[0]]
+            if layer.takes_im2col_gemm(bottom):
+                taking.add(name)
+                pixels = bottom if layer.reverse_dimensions else top
+                assert pixels[0] * pixels[2] * pixels[3] <= GEMM_COLUMNS_MAX, name
+    assert {"conv6", "conv6_1", "conv5_1", "upconv5", "upconv4", "upconv3", "conv_5a", "upsample_5a"} <= taking
+    assert not {"conv_1a", "iconv0", "sgrm1_conv1", "upconv0", "upconv1", "predict_disp0"} & taking

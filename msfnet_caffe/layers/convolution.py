@@ -1,18 +1,21 @@
 """Caffe's Convolution layer (BVLC ``conv_layer.cpp``; the shared parameter reading and shapes are
 :class:`~msfnet_caffe.layers.base_conv.BaseConvolutionLayer`). The arithmetic is
-``torch.nn.functional.conv{1,2,3}d``, or on the CPU, for a 2-D convolution with stride 1, one group and at most
-``FEW_OUTPUTS_MAX`` outputs (MSFNet's disparity predictions), the ``few_output_conv2d`` operator, which computes
-the same and is 3 to 7 times faster there than oneDNN's kernels; Caffe's im2col + GEMM gives the same sums in
-another order (float32 rounding differences only)."""
+``torch.nn.functional.conv{1,2,3}d``, except on the CPU for a 2-D convolution with one group: with stride 1
+and at most ``FEW_OUTPUTS_MAX`` outputs (MSFNet's disparity predictions), the ``few_output_conv2d`` operator,
+which computes the same and is 3 to 7 times faster there than oneDNN's kernels; else, with at most
+``GEMM_COLUMNS_MAX`` output pixels in the batch (the deep, many-channel levels), Caffe's own im2col + GEMM
+(``im2col_conv2d``). All give the same sums in other orders (float32 rounding differences only)."""
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
 
-from msfnet_caffe.ops import FEW_OUTPUTS_MAX, few_output_conv2d
+from msfnet_caffe.ops import FEW_OUTPUTS_MAX, GEMM_COLUMNS_MAX, few_output_conv2d, im2col_conv2d
 
+from .base import Shape
 from .base_conv import BaseConvolutionLayer
 from .registry import register_layer
 
@@ -61,7 +64,16 @@ class ConvolutionLayer(BaseConvolutionLayer):
         return (self.num_spatial == 2 and self.group == 1 and self.num_output <= FEW_OUTPUTS_MAX
                 and all(s == 1 for s in self.stride))
 
+    def takes_im2col_gemm(self, shape: Shape) -> bool:
+        """Whether the CPU forward of an input of ``shape`` (N, C, H, W) takes Caffe's im2col + GEMM:
+        2-D, one group, not few outputs, and N x H_out x W_out <= GEMM_COLUMNS_MAX."""
+        return (self.num_spatial == 2 and self.group == 1 and not self.few_outputs
+                and shape[0] * math.prod(self._output_dims(shape[2:])) <= GEMM_COLUMNS_MAX)
+
     def _convolve(self, x: torch.Tensor) -> torch.Tensor:
-        if x.device.type == "cpu" and x.dtype in (torch.float32, torch.float64) and self.few_outputs:
-            return few_output_conv2d(x, self.weight, self.bias, self.pad, self.dilation)
+        if x.device.type == "cpu" and x.dtype in (torch.float32, torch.float64):
+            if self.few_outputs:
+                return few_output_conv2d(x, self.weight, self.bias, self.pad, self.dilation)
+            if self.takes_im2col_gemm(x.shape):
+                return im2col_conv2d(x, self.weight, self.bias, self.stride, self.pad, self.dilation)
         return _CONV[self.num_spatial](x, self.weight, self.bias, self.stride, self.pad, self.dilation, self.group)

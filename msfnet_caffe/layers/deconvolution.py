@@ -1,13 +1,19 @@
 """Caffe's Deconvolution layer (BVLC ``deconv_layer.cpp``; the shared parameter reading and shapes are
 :class:`~msfnet_caffe.layers.base_conv.BaseConvolutionLayer`). The arithmetic is
-``torch.nn.functional.conv_transpose{1,2,3}d``."""
+``torch.nn.functional.conv_transpose{1,2,3}d``, except on the CPU for a 2-D deconvolution with one group and at
+most ``GEMM_COLUMNS_MAX`` input pixels in the batch (the deep, many-channel levels): Caffe's own GEMM + col2im
+(``im2col_conv_transpose2d``), the same sums in another order."""
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
 
+from msfnet_caffe.ops import GEMM_COLUMNS_MAX, im2col_conv_transpose2d
+
+from .base import Shape
 from .base_conv import BaseConvolutionLayer
 from .registry import register_layer
 
@@ -48,6 +54,14 @@ class DeconvolutionLayer(BaseConvolutionLayer):
             dims.append(out)
         return tuple(dims)
 
+    def takes_im2col_gemm(self, shape: Shape) -> bool:
+        """Whether the CPU forward of an input of ``shape`` (N, C, H, W) takes Caffe's GEMM + col2im:
+        2-D, one group, and N x H_in x W_in <= GEMM_COLUMNS_MAX."""
+        return (self.num_spatial == 2 and self.group == 1
+                and shape[0] * math.prod(shape[2:]) <= GEMM_COLUMNS_MAX)
+
     def _convolve(self, x: torch.Tensor) -> torch.Tensor:
+        if x.device.type == "cpu" and x.dtype in (torch.float32, torch.float64) and self.takes_im2col_gemm(x.shape):
+            return im2col_conv_transpose2d(x, self.weight, self.bias, self.stride, self.pad, self.dilation)
         return _CONV_TRANSPOSE[self.num_spatial](x, self.weight, self.bias, self.stride, self.pad, 0, self.group,
                                                  self.dilation)

@@ -1,5 +1,5 @@
 """msfnet-caffe's custom operators: Correlation1D, the disparity warp, the few-output convolution and the
-solver's fused update.
+solver's fused update; and Caffe's im2col + GEMM convolutions (``im2col_gemm``, composed of torch operations).
 
 Importing this package loads the C++ operator library (``_library``) and then
 registers, from Python, what PyTorch expects there: fake kernels, autograd
@@ -8,6 +8,7 @@ formulas and the pure-PyTorch references as CUDA kernels.
 from . import _library, correlation, few_output_conv, solver_update, warp
 from .correlation import correlation1d, correlation1d_with
 from .few_output_conv import FEW_OUTPUTS_MAX, few_output_conv2d
+from .im2col_gemm import GEMM_COLUMNS_MAX, im2col_conv2d, im2col_conv_transpose2d
 from .reference import (
     correlation1d_backward_reference,
     correlation1d_reference,
@@ -47,6 +48,7 @@ __all__ = [
     "Correlation1dGeometry",
     "CorrelationType",
     "FEW_OUTPUTS_MAX",
+    "GEMM_COLUMNS_MAX",
     "correlation1d",
     "correlation1d_with",
     "correlation1d_backward_reference",
@@ -57,5 +59,7 @@ __all__ = [
     "disparity_warp_reference",
     "few_output_conv2d",
     "fused_update_applies",
+    "im2col_conv2d",
+    "im2col_conv_transpose2d",
     "solver_update_",
 ]
