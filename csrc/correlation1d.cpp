@@ -15,18 +15,7 @@ namespace {
 
 constexpr const char* kOp = "correlation1d";
 
-const Correlation1dKernelSet& select_kernels() {
-  switch (selected_cpu_isa(kOp)) {
-#if defined(MSFNET_CAFFE_HAVE_X86_KERNELS)
-    case CpuIsa::kAvx512:
-      return correlation1d_kernels_avx512();
-    case CpuIsa::kAvx2:
-      return correlation1d_kernels_avx2();
-#endif
-    default:
-      return correlation1d_kernels_generic();
-  }
-}
+const Correlation1dKernelSet& select_kernels() { return MSFNET_CAFFE_SELECT_KERNELS(kOp, correlation1d_kernels); }
 
 Correlation1dGeometry checked_geometry(const at::Tensor& f1, const at::Tensor& f2,
                                        int64_t kernel_size, int64_t max_displacement,

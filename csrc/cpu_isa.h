@@ -18,4 +18,29 @@ CpuIsa selected_cpu_isa(const char* op);
 
 const char* cpu_isa_name(CpuIsa isa);
 
+// The kernel set that `isa` runs, of an operator whose kernels are compiled once
+// per instruction set (cpu_kernels_isa.inc): use MSFNET_CAFFE_SELECT_KERNELS.
+template <typename KernelSet>
+const KernelSet& kernels_of_isa(CpuIsa isa, const KernelSet& (*generic)(),
+                                const KernelSet& (*avx2)(), const KernelSet& (*avx512)()) {
+  switch (isa) {
+    case CpuIsa::kAvx512:
+      return avx512();
+    case CpuIsa::kAvx2:
+      return avx2();
+    default:
+      return generic();
+  }
+}
+
 }  // namespace msfnet_caffe
+
+// The kernel set `<name>_generic()`, `<name>_avx2()` or `<name>_avx512()` that
+// selected_cpu_isa(op) picks (only the generic one off x86-64).
+#if defined(MSFNET_CAFFE_HAVE_X86_KERNELS)
+#define MSFNET_CAFFE_SELECT_KERNELS(op, name)                          \
+  ::msfnet_caffe::kernels_of_isa(::msfnet_caffe::selected_cpu_isa(op), \
+                                 name##_generic, name##_avx2, name##_avx512)
+#else
+#define MSFNET_CAFFE_SELECT_KERNELS(op, name) name##_generic()
+#endif

@@ -41,18 +41,7 @@ void check_warp_inputs(const at::Tensor& feature, const at::Tensor& disparity) {
                     ": feature width must be below 2^31 - 1, got shape ", feature.sizes());
 }
 
-const DisparityWarpKernelSet& select_kernels() {
-  switch (selected_cpu_isa(kOp)) {
-#if defined(MSFNET_CAFFE_HAVE_X86_KERNELS)
-    case CpuIsa::kAvx512:
-      return disparity_warp_kernels_avx512();
-    case CpuIsa::kAvx2:
-      return disparity_warp_kernels_avx2();
-#endif
-    default:
-      return disparity_warp_kernels_generic();
-  }
-}
+const DisparityWarpKernelSet& select_kernels() { return MSFNET_CAFFE_SELECT_KERNELS(kOp, disparity_warp_kernels); }
 
 }  // namespace
 

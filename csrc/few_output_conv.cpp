@@ -78,18 +78,7 @@ FewOutputConvGeometry check_and_measure(const at::Tensor& input, const at::Tenso
   return g;
 }
 
-const FewOutputConvKernelSet& select_kernels() {
-  switch (selected_cpu_isa(kOp)) {
-#if defined(MSFNET_CAFFE_HAVE_X86_KERNELS)
-    case CpuIsa::kAvx512:
-      return few_output_conv_kernels_avx512();
-    case CpuIsa::kAvx2:
-      return few_output_conv_kernels_avx2();
-#endif
-    default:
-      return few_output_conv_kernels_generic();
-  }
-}
+const FewOutputConvKernelSet& select_kernels() { return MSFNET_CAFFE_SELECT_KERNELS(kOp, few_output_conv_kernels); }
 
 }  // namespace
 

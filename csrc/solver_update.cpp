@@ -94,18 +94,7 @@ void check_all_disjoint(const std::vector<std::pair<std::string, const at::Tenso
   }
 }
 
-const SolverUpdateKernelSet& select_kernels() {
-  switch (selected_cpu_isa(kOp)) {
-#if defined(MSFNET_CAFFE_HAVE_X86_KERNELS)
-    case CpuIsa::kAvx512:
-      return solver_update_kernels_avx512();
-    case CpuIsa::kAvx2:
-      return solver_update_kernels_avx2();
-#endif
-    default:
-      return solver_update_kernels_generic();
-  }
-}
+const SolverUpdateKernelSet& select_kernels() { return MSFNET_CAFFE_SELECT_KERNELS(kOp, solver_update_kernels); }
 
 }  // namespace
 
