@@ -17,6 +17,10 @@ Runs, in one process and so under the same conditions:
 4. The few-output convolution (float32, 3 x 3, pad 1): the C++ kernel against torch.nn.functional.conv2d
    (oneDNN) at MSFNet's prediction sizes, forward and backward (input and weight gradients) separately, for
    1 to 8 outputs over 97 channels; the ratio conv2d / C++ decides FEW_OUTPUTS_MAX.
+5. Caffe's im2col + GEMM (msfnet_caffe.ops.im2col_conv2d / im2col_conv_transpose2d) against F.conv2d /
+   F.conv_transpose2d (oneDNN), forward + backward through autograd, at MSFNet's deep levels at the demo's
+   2 x 128 x 256, three of them past GEMM_COLUMNS_MAX. These are isolated calls with torch's default
+   allocator; the threshold itself was measured on the whole training iteration (docs/architecture.md).
 
 Each timing: one warm-up call, then the best (min) and median of --repeats
 calls, timed with time.perf_counter. Ratios use the min. Targets are printed
@@ -364,7 +368,7 @@ def bench_warp(repeats: int, copy_gbps: float, n=2, c=32, h=384, w=768, d_max=64
     return summary, "\n".join(lines)
 
 
-# --------------------------------------------------------------------------- main
+# --------------------------------------------------------------------------- few-output convolution
 
 def bench_few_output_conv(repeats: int, copy_gbps: float) -> tuple[dict, str]:
     """The few-output convolution's kernel against F.conv2d, forward and backward (input + weight gradients)."""
@@ -400,6 +404,60 @@ def bench_few_output_conv(repeats: int, copy_gbps: float) -> tuple[dict, str]:
                      f"(C++ {ours_backward['min_s'] / floor_backward:4.1f}x its floor)")
     lines.append(f"  the Convolution layer takes the kernel for num_output <= {ops.FEW_OUTPUTS_MAX}")
     return results, "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- im2col + GEMM
+
+# (name, transposed, input shape, output channels, kernel, stride, pad): MSFNet's layers at 2 x 128 x 256, and
+# three with more than GEMM_COLUMNS_MAX columns (1024).
+IM2COL_CASES = (
+    ("conv6_1", False, (2, 1024, 2, 4), 1024, 3, 1, 1),
+    ("conv6", False, (2, 512, 4, 8), 1024, 3, 2, 1),
+    ("conv5_1", False, (2, 512, 4, 8), 512, 3, 1, 1),
+    ("conv4_1", False, (2, 512, 8, 16), 512, 3, 1, 1),
+    ("upconv5", True, (2, 1024, 2, 4), 512, 4, 2, 1),
+    ("upsample_5a", True, (2, 512, 4, 8), 512, 4, 4, 0),
+    ("conv3_1", False, (2, 145, 16, 32), 256, 3, 1, 1),
+    ("iconv3", False, (2, 385, 16, 32), 128, 3, 1, 1),
+    ("upconv2", True, (2, 128, 16, 32), 64, 4, 2, 1),
+)
+
+
+def bench_im2col_gemm(repeats: int) -> tuple[dict, str]:
+    """im2col + GEMM against oneDNN, forward + backward (input, weight and bias gradients) through autograd."""
+    lines = ["Caffe's im2col + GEMM against oneDNN, float32, forward + backward (ratio oneDNN / im2col; columns: "
+             "batch x output pixels of a Convolution, x input pixels of a Deconvolution)"]
+    results = {}
+    generator = torch.Generator().manual_seed(0)
+    for name, transposed, shape, outputs, kernel, stride, pad in IM2COL_CASES:
+        x = torch.randn(shape, generator=generator).requires_grad_()
+        weight_shape = (shape[1], outputs, kernel, kernel) if transposed else (outputs, shape[1], kernel, kernel)
+        weight = (torch.randn(weight_shape, generator=generator) * 0.01).requires_grad_()
+        bias = torch.zeros(outputs, requires_grad=True)
+        if transposed:
+            onednn = lambda: F.conv_transpose2d(x, weight, bias, stride, pad)  # noqa: E731
+            gemm = lambda: ops.im2col_conv_transpose2d(x, weight, bias, (stride, stride), (pad, pad))  # noqa: E731
+            columns = shape[0] * shape[2] * shape[3]
+        else:
+            onednn = lambda: F.conv2d(x, weight, bias, stride, pad)  # noqa: E731
+            gemm = lambda: ops.im2col_conv2d(x, weight, bias, (stride, stride), (pad, pad))  # noqa: E731
+            columns = shape[0] * ((shape[2] + 2 * pad - kernel) // stride + 1) * ((shape[3] + 2 * pad - kernel)
+                                                                                  // stride + 1)
+        grad = torch.randn(onednn().shape, generator=generator)
+        times = {path: bench(lambda f=f: torch.autograd.grad(f(), (x, weight, bias), grad), repeats)
+                 for path, f in (("onednn", onednn), ("im2col_gemm", gemm))}
+        ratio = times["onednn"]["min_s"] / times["im2col_gemm"]["min_s"]
+        taken = columns <= ops.GEMM_COLUMNS_MAX
+        results[name] = {**times, "columns": columns, "taken": taken, "ratio": ratio}
+        lines.append(f"  {name:12s} {'x'.join(map(str, shape)):>14s} -> {outputs:4d}, {kernel}x{kernel} s{stride}, "
+                     f"{columns:4d} columns ({'taken' if taken else 'not taken'}): oneDNN "
+                     f"{times['onednn']['min_s'] * MS:6.2f} ms, im2col {times['im2col_gemm']['min_s'] * MS:6.2f} ms: "
+                     f"{ratio:4.2f}x")
+    lines.append(f"  the layers take im2col + GEMM for at most GEMM_COLUMNS_MAX = {ops.GEMM_COLUMNS_MAX} columns")
+    return results, "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- main
 
 
 def main(argv=None) -> int:
@@ -464,6 +522,10 @@ def main(argv=None) -> int:
     print(text)
     print()
 
+    im2col, text = bench_im2col_gemm(repeats)
+    print(text)
+    print()
+
     elapsed = time.perf_counter() - t_start
     targets = [
         ("correlation (a) reference/C++ >= 20x", corr["(a)"]["target_ratio_met"]),
@@ -480,7 +542,7 @@ def main(argv=None) -> int:
 
     if args.json:
         results = {"header": header, "matmul": mm, "copy": cp, "correlation": corr, "disparity_warp": warp,
-                   "few_output_conv": few_output, "targets": dict(targets), "elapsed_s": elapsed}
+                   "few_output_conv": few_output, "im2col_gemm": im2col, "targets": dict(targets), "elapsed_s": elapsed}
         d = os.path.dirname(os.path.abspath(args.json))
         os.makedirs(d, exist_ok=True)
         with open(args.json, "w") as f:

@@ -336,9 +336,9 @@ def test_few_outputs_take_the_operator_with_conv2d_results(body, shape, takes_op
 
 
 @pytest.mark.parametrize("body, shape, takes_im2col", [
-    ("num_output: 8 kernel_size: 3 pad: 1", (2, 4, 8, 16), True),  # 256 output pixels in the batch
-    ("num_output: 8 kernel_size: 3 pad: 1", (2, 4, 8, 17), False),  # 272
-    ("num_output: 8 kernel_size: 3 stride: 2 pad: 1", (1, 4, 31, 31), True),  # 16 x 16 out
+    ("num_output: 8 kernel_size: 3 pad: 1", (2, 4, 8, 8), True),  # 128 output pixels in the batch
+    ("num_output: 8 kernel_size: 3 pad: 1", (2, 4, 8, 9), False),  # 144
+    ("num_output: 8 kernel_size: 3 stride: 2 pad: 1", (1, 4, 21, 21), True),  # 11 x 11 out
     ("num_output: 2 kernel_size: 3 stride: 2", (1, 4, 7, 9), True),  # few outputs but strided
     ("num_output: 2 kernel_size: 3", (1, 4, 7, 9), False),  # the few-output operator
     ("num_output: 6 kernel_size: 3 group: 2", (1, 4, 7, 9), False),

@@ -139,8 +139,8 @@ def test_several_bottoms_share_the_weights_and_accumulate_their_gradients():
 
 
 @pytest.mark.parametrize("body, shape, takes_im2col", [
-    ("num_output: 8 kernel_size: 4 stride: 2 pad: 1", (2, 4, 8, 16), True),  # 256 input pixels in the batch
-    ("num_output: 8 kernel_size: 4 stride: 2 pad: 1", (2, 4, 8, 17), False),  # 272
+    ("num_output: 8 kernel_size: 4 stride: 2 pad: 1", (2, 4, 8, 8), True),  # 128 input pixels in the batch
+    ("num_output: 8 kernel_size: 4 stride: 2 pad: 1", (2, 4, 8, 9), False),  # 144
     ("num_output: 3 kernel_size: 8 stride: 4 pad: 2", (1, 5, 3, 4), True),
     ("num_output: 1 kernel_size: 4 stride: 2 pad: 1", (1, 1, 4, 8), True),  # a disparity's upsampling
     ("num_output: 4 kernel_size: 4 stride: 2 pad: 1 group: 4", (1, 4, 4, 8), False),

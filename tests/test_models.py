@@ -360,7 +360,7 @@ def test_solvers_name_a_net_that_builds(solver, data_tree, monkeypatch):
 
 
 def test_msfnets_deep_levels_take_im2col_gemm_at_the_demo_size():
-    """At batch 2 x 128 x 256 the 2 x 4 to 8 x 16 levels (at most GEMM_COLUMNS_MAX output pixels of a
+    """At batch 2 x 128 x 256 the 2 x 4 and 4 x 8 levels (at most GEMM_COLUMNS_MAX output pixels of a
     Convolution, input pixels of a Deconvolution, in the batch) take Caffe's im2col + GEMM; the rest stays on
     oneDNN or the few-output operator."""
     from msfnet_caffe.layers.base_conv import BaseConvolutionLayer
@@ -375,5 +375,5 @@ def test_msfnets_deep_levels_take_im2col_gemm_at_the_demo_size():
                 taking.add(name)
                 pixels = bottom if layer.reverse_dimensions else top
                 assert pixels[0] * pixels[2] * pixels[3] <= GEMM_COLUMNS_MAX, name
-    assert {"conv6", "conv6_1", "conv5_1", "upconv5", "upconv4", "upconv3", "conv_5a", "upsample_5a"} <= taking
-    assert not {"conv_1a", "iconv0", "sgrm1_conv1", "upconv0", "upconv1", "predict_disp0"} & taking
+    assert {"conv6", "conv6_1", "conv5_1", "upconv5", "upconv4", "conv_5a", "upsample_5a", "iconv5"} <= taking
+    assert not {"conv_1a", "iconv0", "sgrm1_conv1", "upconv0", "conv4_1", "upconv3", "predict_disp0"} & taking

@@ -1,5 +1,5 @@
 """Caffe's own convolution algorithm, im2col + GEMM, for the layers where it beats oneDNN on the CPU: those
-with few output pixels and many channels (MSFNet's 2 x 4 to 8 x 16 levels at the demo's size, 2 x 128 x 256).
+with few output pixels and many channels (MSFNet's 2 x 4 and 4 x 8 levels at the demo's size, 2 x 128 x 256).
 
 Caffe (``base_conv_layer.cpp``) unfolds each image's receptive fields into a column matrix (``im2col``) and
 multiplies it by the weight matrix. Here the columns of the whole batch go into one matrix, so one GEMM reads
@@ -23,10 +23,10 @@ from torch.autograd.function import once_differentiable
 from ._checks import check_floating, check_nchw, check_same_kind, shape_str
 
 # The most GEMM columns (batch x output pixels of a Convolution, batch x input pixels of a Deconvolution) for
-# which the layers take im2col + GEMM. Measured on MSFNet's training iteration at 2 x 128 x 256 (AMD EPYC, AVX2,
-# 180-189 GFLOP/s): 256 takes the 20 layers at 2 x 4 to 8 x 16 pixels and saved 4 % of the iteration (separate
-# runs in turns; 10-12 % interleaved in one process), 1024 takes 35 and saved less (5 % interleaved).
-GEMM_COLUMNS_MAX = 256
+# which the layers take im2col + GEMM. Measured on the AMD EPYC, AVX2 (docs/architecture.md): alone, MSFNet's
+# layers with 16 and 64 columns at 2 x 128 x 256 ran 1.0-1.7x oneDNN's speed, those with 256 0.76-1.05x; on the
+# whole training iteration 64 and 256 tied, and 128 was 1.04x the tree without this path.
+GEMM_COLUMNS_MAX = 128
 
 
 def _pairs(op: str, **values: Sequence[int]) -> list[tuple[int, int]]:
