@@ -50,3 +50,16 @@ def check_gradient_eltwise(text, *checker_args, **checker_options):
     layer, _ = make(text, (2, 3, 4, 5))
     x = torch.randn(2, 3, 4, 5, generator=torch.Generator().manual_seed(1701))
     return GradientChecker(*checker_args, **checker_options).check_gradient_eltwise(lambda b: layer(*b), [x])
+
+
+def assert_matches_functional(layer, x, functional, generator, tolerance=1e-12):
+    """The layer's top, and its gradients in ``x`` and the weight, equal ``functional(x, weight)``'s: a
+    convolution layer against the ``torch.nn.functional`` call it stands for."""
+    (top,) = layer(x)
+    weight = layer.weight.detach().clone().requires_grad_()
+    expected = functional(x, weight)
+    torch.testing.assert_close(top, expected, rtol=tolerance, atol=tolerance)
+    grad = torch.randn(top.shape, dtype=top.dtype, generator=generator)
+    for one, other in zip(torch.autograd.grad(top, (x, layer.weight), grad),
+                          torch.autograd.grad(expected, (x, weight), grad)):
+        torch.testing.assert_close(one, other, rtol=tolerance, atol=tolerance)

@@ -6,6 +6,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 from golden import check_single_layer_case, layer_cases_of
+from layer_helpers import assert_matches_functional
 
 import msfnet_caffe.layers.convolution as convolution_module  # registers Convolution
 import msfnet_caffe.layers.deconvolution  # noqa: F401  (registers Deconvolution)
@@ -303,6 +304,11 @@ def test_several_bottoms_accumulate_the_parameter_gradients():
     torch.testing.assert_close(a.grad, ga)
 
 
+def functional_of(layer, dims):
+    conv = {4: F.conv2d, 5: F.conv3d}[dims]
+    return lambda x, weight: conv(x, weight, layer.bias, layer.stride, layer.pad, layer.dilation, layer.group)
+
+
 @pytest.mark.parametrize("body, shape, takes_operator", [
     ("num_output: 1 kernel_size: 3 pad: 1", (2, 5, 7, 9), True),
     ("num_output: 4 kernel_size: 3 dilation: 2", (1, 3, 9, 9), True),
@@ -322,17 +328,8 @@ def test_few_outputs_take_the_operator_with_conv2d_results(body, shape, takes_op
     assert layer.few_outputs == takes_operator
     x = torch.randn(shape, dtype=torch.float64, generator=generator, requires_grad=True)
     layer.double()
-    (top,) = layer(x)
+    assert_matches_functional(layer, x, functional_of(layer, len(shape)), generator)
     assert len(calls) == int(takes_operator)
-    conv = {4: F.conv2d, 5: F.conv3d}[len(shape)]
-    weight = layer.weight.detach().clone().requires_grad_()
-    expected = conv(x, weight, layer.bias, layer.stride, layer.pad, layer.dilation, layer.group)
-    torch.testing.assert_close(top, expected, rtol=1e-12, atol=1e-12)
-    grad = torch.randn(top.shape, dtype=torch.float64, generator=generator)
-    got = torch.autograd.grad(top, (x, layer.weight), grad)
-    want = torch.autograd.grad(expected, (x, weight), grad)
-    for one, other in zip(got, want):
-        torch.testing.assert_close(one, other, rtol=1e-12, atol=1e-12)
 
 
 @pytest.mark.parametrize("body, shape, takes_im2col", [
@@ -353,13 +350,5 @@ def test_few_output_pixels_take_im2col_gemm_with_conv_results(body, shape, takes
     assert layer.takes_im2col_gemm(shape) == takes_im2col
     layer.double()
     x = torch.randn(shape, dtype=torch.float64, generator=generator, requires_grad=True)
-    (top,) = layer(x)
+    assert_matches_functional(layer, x, functional_of(layer, len(shape)), generator)
     assert len(calls) == int(takes_im2col)
-    conv = {4: F.conv2d, 5: F.conv3d}[len(shape)]
-    weight = layer.weight.detach().clone().requires_grad_()
-    expected = conv(x, weight, layer.bias, layer.stride, layer.pad, layer.dilation, layer.group)
-    torch.testing.assert_close(top, expected, rtol=1e-12, atol=1e-12)
-    grad = torch.randn(top.shape, dtype=torch.float64, generator=generator)
-    for one, other in zip(torch.autograd.grad(top, (x, layer.weight), grad),
-                          torch.autograd.grad(expected, (x, weight), grad)):
-        torch.testing.assert_close(one, other, rtol=1e-12, atol=1e-12)

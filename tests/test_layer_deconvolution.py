@@ -5,6 +5,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 from golden import check_single_layer_case, layer_cases_of
+from layer_helpers import assert_matches_functional
 
 import msfnet_caffe.layers.convolution  # registers Convolution
 import msfnet_caffe.layers.deconvolution as deconvolution_module  # registers Deconvolution
@@ -157,13 +158,7 @@ def test_few_input_pixels_take_gemm_col2im_with_conv_transpose_results(body, sha
     assert layer.takes_im2col_gemm(shape) == takes_im2col
     layer.double()
     x = torch.randn(shape, dtype=torch.float64, generator=generator, requires_grad=True)
-    (top,) = layer(x)
-    assert len(calls) == int(takes_im2col)
     conv = {4: F.conv_transpose2d, 5: F.conv_transpose3d}[len(shape)]
-    weight = layer.weight.detach().clone().requires_grad_()
-    expected = conv(x, weight, layer.bias, layer.stride, layer.pad, 0, layer.group, layer.dilation)
-    torch.testing.assert_close(top, expected, rtol=1e-12, atol=1e-12)
-    grad = torch.randn(top.shape, dtype=torch.float64, generator=generator)
-    for one, other in zip(torch.autograd.grad(top, (x, layer.weight), grad),
-                          torch.autograd.grad(expected, (x, weight), grad)):
-        torch.testing.assert_close(one, other, rtol=1e-12, atol=1e-12)
+    assert_matches_functional(layer, x, lambda x, weight: conv(x, weight, layer.bias, layer.stride, layer.pad, 0,
+                                                               layer.group, layer.dilation), generator)
+    assert len(calls) == int(takes_im2col)
