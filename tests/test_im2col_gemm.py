@@ -139,6 +139,16 @@ def test_empty_batch(transposed, generator):
     assert x.grad.shape == x.shape and not weight.grad.any() and not b.grad.any()
 
 
+@pytest.mark.parametrize("transposed", [False, True], ids=["conv", "deconv"])
+def test_strided_views_as_inputs(transposed, generator):
+    x, weight, b, stride, pad, dilation = case(GEOMETRIES[1], torch.float64, generator, transposed)
+    x_view = x.transpose(2, 3).contiguous().transpose(2, 3)  # same values, other strides
+    b_view = torch.stack([b, b], dim=1)[:, 0]  # stride 2
+    assert not x_view.is_contiguous() and not b_view.is_contiguous()
+    torch.testing.assert_close(ours(transposed, x_view, weight, b_view, stride, pad, dilation),
+                               torch_reference(transposed, x, weight, b, stride, pad, dilation))
+
+
 def test_output_size_formulas():
     assert im2col_gemm.conv2d_output_size((2, 4), (3, 3), (1, 1), (1, 1), (1, 1)) == (2, 4)
     assert im2col_gemm.conv2d_output_size((7, 9), (3, 2), (2, 3), (1, 0), (1, 2)) == (4, 3)
@@ -166,6 +176,8 @@ X = torch.zeros(1, 3, 4, 4)
     (im2col_conv2d, (X, torch.zeros(2, 3, 3, 3), None, (1, 1), (-1, 0)), ValueError, "padding >= 0"),
     (im2col_conv2d, (X, torch.zeros(2, 3, 3, 3), None, (1,)), ValueError, "stride must have 2 values"),
     (im2col_conv2d, (X, torch.zeros(2, 3, 5, 5)), ValueError, "larger than the padded input"),
+    (im2col_conv2d, (X, torch.zeros(2, 3, 0, 3)), ValueError, r"kernel of at least 1 x 1, got shape \[2, 3, 0, 3\]"),
+    (im2col_conv_transpose2d, (X, torch.zeros(3, 0, 3, 3)), ValueError, "at least one channel"),
     (im2col_conv_transpose2d, (X, torch.zeros(3, 2, 1, 1), None, (1, 1), (3, 3)), ValueError,
      "is not positive"),
 ])

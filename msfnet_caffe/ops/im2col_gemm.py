@@ -52,6 +52,9 @@ def _check(op: str, input: torch.Tensor, weight: torch.Tensor, bias: torch.Tenso
         layout = "(C_in, C_out, kH, kW)" if transposed else "(C_out, C_in, kH, kW)"
         raise ValueError(f"{op}: weight must be a 4-D {layout} tensor, got shape {got}")
     check_same_kind(op, "input", input, "weight", weight)
+    if min(weight.shape) < 1:
+        raise ValueError(f"{op}: weight must have at least one channel each way and a kernel of at least 1 x 1, "
+                         f"got shape {shape_str(weight)}")
     in_channels, out_channels = weight.shape[:2] if transposed else weight.shape[1::-1]
     if in_channels != input.shape[1]:
         raise ValueError(f"{op}: weight of shape {shape_str(weight)} takes {in_channels} input channels but "
@@ -101,7 +104,7 @@ class _Im2colConv2d(torch.autograd.Function):
         else:
             output.copy_(torch.mm(weight_rows, columns).view(out_channels, n, *out_size).transpose(0, 1))
         if bias is not None:
-            output += bias.view(1, -1, 1, 1)
+            output += bias.reshape(1, -1, 1, 1)
         ctx.save_for_backward(columns, weight)
         ctx.geometry = (tuple(input.shape), stride, padding, dilation, bias is not None)
         return output
@@ -137,7 +140,7 @@ class _Im2colConvTranspose2d(torch.autograd.Function):
         output = F.fold(_batched(columns, n, (pixels,)), out_size, kernel, dilation=dilation, padding=padding,
                         stride=stride)
         if bias is not None:
-            output += bias.view(1, -1, 1, 1)
+            output += bias.reshape(1, -1, 1, 1)
         ctx.save_for_backward(rows, weight)
         ctx.geometry = (tuple(input.shape), stride, padding, dilation, bias is not None)
         return output
