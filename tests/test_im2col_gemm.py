@@ -184,3 +184,20 @@ X = torch.zeros(1, 3, 4, 4)
 def test_bad_arguments_name_the_tensor_and_its_shape(op, args, error, words):
     with pytest.raises(error, match=words):
         op(*args)
+
+
+def test_torch_compile(generator):
+    x, weight, b, stride, pad, dilation = case(GEOMETRIES[0], torch.float32, generator, False)
+    up = torch.randn(5, 3, 4, 4, generator=generator)
+
+    def net(x, weight, up):
+        y = im2col_conv2d(x, weight, b, stride, pad, dilation).relu()
+        return im2col_conv_transpose2d(y, up, None, (2, 2), (1, 1)).sum()
+
+    compiled = torch.compile(net, backend="aot_eager", fullgraph=True)
+    leaves = [t.clone().requires_grad_() for t in (x, weight, up)]
+    twins = [t.clone().requires_grad_() for t in (x, weight, up)]
+    compiled(*leaves).backward()
+    net(*twins).backward()
+    for one, other in zip(leaves, twins):
+        torch.testing.assert_close(one.grad, other.grad)
