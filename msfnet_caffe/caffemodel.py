@@ -39,6 +39,7 @@ Loading the weights into a net, with Caffe's checks, is
 from __future__ import annotations
 
 import math
+import mmap
 import os
 import sys
 from collections.abc import Iterator, Mapping
@@ -70,6 +71,7 @@ __all__ = [
     "encode_solverstate",
     "read_caffemodel",
     "read_solverstate",
+    "read_solverstate_iter",
     "tensor_to_blob",
     "write_caffemodel",
     "write_solverstate",
@@ -461,6 +463,24 @@ def read_solverstate(path_or_bytes) -> SolverState:
     """
     data, source = _read_bytes(path_or_bytes)
     return decode_solverstate(data, source)
+
+
+def read_solverstate_iter(path) -> int:
+    """The ``iter`` of a binary ``.solverstate`` file without reading its history: the file is mapped and only
+    its top-level fields' tags (and ``iter`` itself) are read, so a snapshot of hundreds of MB costs a few pages.
+    0 (the proto default) when the field is absent, the last value when it repeats (protobuf's rule). Raises
+    :class:`CaffeModelFormatError` where :func:`read_solverstate` would on those fields."""
+    path = os.fspath(path)
+    with open(path, "rb") as handle:
+        if os.fstat(handle.fileno()).st_size == 0:  # an empty message (mmap cannot map nothing)
+            return 0
+        with mmap.mmap(handle.fileno(), 0, access=mmap.ACCESS_READ) as data:
+            reader = Reader(data, str(path), CaffeModelFormatError)
+            iteration = 0
+            for item in reader.fields(0, len(data), "SolverState", _STATE_FIELDS):
+                if item.number == 1:
+                    iteration = reader.int32(item, "SolverState iter")
+            return iteration
 
 
 # --------------------------------------------------------------------------

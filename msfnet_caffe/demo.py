@@ -298,7 +298,7 @@ def run_demo(*, iterations: int | None = None, pairs: int = 40, stream: TextIO |
     (a ``.solverstate`` of an earlier demo run) resumes its training, as ``msfnet-caffe train --snapshot``."""
     import torch
 
-    from msfnet_caffe.caffemodel import read_solverstate
+    from msfnet_caffe.caffemodel import read_solverstate_iter
     from msfnet_caffe.classical import sgbm_disparity
     from msfnet_caffe.data import SyntheticStereo
     from msfnet_caffe.inference import DisparityPredictor
@@ -315,7 +315,7 @@ def run_demo(*, iterations: int | None = None, pairs: int = 40, stream: TextIO |
         raise MissingFileError(snapshot, "demo --snapshot", "not found")
     _ensure_data(stream)
     Path("snapshots").mkdir(exist_ok=True)
-    resumed_at = read_solverstate(snapshot).iter if snapshot is not None else 0
+    resumed_at = read_solverstate_iter(snapshot) if snapshot is not None else 0
     solver_source = _solver_with(iterations)
     spec = read_solver_parameter(solver_source)
     max_iter = spec.params.max_iter

@@ -29,6 +29,7 @@ from msfnet_caffe.caffemodel import (
     encode_solverstate,
     read_caffemodel,
     read_solverstate,
+    read_solverstate_iter,
     tensor_to_blob,
     write_caffemodel,
     write_solverstate,
@@ -229,6 +230,29 @@ def _check_written_structure(data: bytes, net_name):
             assert [(f.number, f.wire_type) for f in shape] == [(1, 2)]
             dims = r.packed_varints(shape[0], "dims")
             assert (blob[0].end - blob[0].start) == 4 * int(np.prod(dims))
+
+
+@pytest.mark.parametrize("path", SOLVERSTATES, ids=_ids(SOLVERSTATES))
+def test_real_solverstate_iter_alone(path):
+    assert read_solverstate_iter(path) == read_solverstate(path).iter == 3
+
+
+def test_solverstate_iter_alone_follows_protobuf_and_refuses_damage(tmp_path):
+    def written(data: bytes):
+        path = tmp_path / "state.solverstate"
+        path.write_bytes(data)
+        return path
+
+    history = ld(3, ld(5, f32s(range(1000))))
+    assert read_solverstate_iter(written(vi(1, 12345) + ld(2, b"net.caffemodel") + history + vi(4, 2))) == 12345
+    assert read_solverstate_iter(written(ld(2, b"net.caffemodel") + history)) == 0  # absent: the default
+    assert read_solverstate_iter(written(b"")) == 0
+    assert read_solverstate_iter(written(vi(1, 7) + history + vi(1, 9))) == 9  # repeated: the last
+    whole = vi(1, 5) + history + vi(4, 1)
+    with pytest.raises(CaffeModelFormatError, match="state.solverstate"):
+        read_solverstate_iter(written(whole[:len(whole) // 2]))  # truncated inside the history blob
+    with pytest.raises(CaffeModelFormatError, match="iter"):
+        read_solverstate_iter(written(ld(1, b"xx")))  # iter with the wrong wire type
 
 
 @pytest.mark.parametrize("path", SOLVERSTATES, ids=_ids(SOLVERSTATES))
