@@ -1,5 +1,6 @@
 """Small helpers of the per-layer tests: write a ``layer { ... }`` block, build and set up its layer, locate
-text in it, and the two gradient checks of one-bottom layers."""
+text in it, the two gradient checks of one-bottom layers, a convolution layer against its functional call, and
+a counter of calls to a module's function (which arithmetic path a layer took)."""
 from __future__ import annotations
 
 import torch
@@ -63,3 +64,12 @@ def assert_matches_functional(layer, x, functional, generator, tolerance=1e-12):
     for one, other in zip(torch.autograd.grad(top, (x, layer.weight), grad),
                           torch.autograd.grad(expected, (x, weight), grad)):
         torch.testing.assert_close(one, other, rtol=tolerance, atol=tolerance)
+
+
+def count_calls(monkeypatch, module, name):
+    """Wraps ``module.name`` (for the test's duration) so that each call appends to the returned list: which
+    of a layer's arithmetic paths a forward took."""
+    calls = []
+    function = getattr(module, name)
+    monkeypatch.setattr(module, name, lambda *args: calls.append(args) or function(*args))
+    return calls

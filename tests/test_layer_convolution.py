@@ -6,7 +6,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 from golden import check_single_layer_case, layer_cases_of
-from layer_helpers import assert_matches_functional
+from layer_helpers import assert_matches_functional, count_calls
 
 import msfnet_caffe.layers.convolution as convolution_module  # registers Convolution
 import msfnet_caffe.layers.deconvolution  # noqa: F401  (registers Deconvolution)
@@ -318,11 +318,7 @@ def functional_of(layer, dims):
     ("num_output: 1 kernel_size: 3 bias_term: false", (1, 3, 5, 6, 7), False),  # 3-D
 ])
 def test_few_outputs_take_the_operator_with_conv2d_results(body, shape, takes_operator, monkeypatch, generator):
-    import msfnet_caffe.layers.convolution as module
-
-    calls = []
-    operator = module.few_output_conv2d
-    monkeypatch.setattr(module, "few_output_conv2d", lambda *args: calls.append(1) or operator(*args))
+    calls = count_calls(monkeypatch, convolution_module, "few_output_conv2d")
     layer = make_layer(body + ' weight_filler { type: "gaussian" std: 0.5 } bias_filler { type: "gaussian" }')
     layer.setup([shape])
     assert layer.few_outputs == takes_operator
@@ -342,9 +338,7 @@ def test_few_outputs_take_the_operator_with_conv2d_results(body, shape, takes_op
     ("num_output: 6 kernel_size: 3", (1, 3, 5, 6, 7), False),  # 3-D
 ])
 def test_few_output_pixels_take_im2col_gemm_with_conv_results(body, shape, takes_im2col, monkeypatch, generator):
-    calls = []
-    operator = convolution_module.im2col_conv2d
-    monkeypatch.setattr(convolution_module, "im2col_conv2d", lambda *args: calls.append(1) or operator(*args))
+    calls = count_calls(monkeypatch, convolution_module, "im2col_conv2d")
     layer = make_layer(body + ' weight_filler { type: "gaussian" std: 0.5 } bias_filler { type: "gaussian" }')
     layer.setup([shape])
     assert layer.takes_im2col_gemm(shape) == takes_im2col

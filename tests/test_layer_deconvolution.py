@@ -5,7 +5,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 from golden import check_single_layer_case, layer_cases_of
-from layer_helpers import assert_matches_functional
+from layer_helpers import assert_matches_functional, count_calls
 
 import msfnet_caffe.layers.convolution  # registers Convolution
 import msfnet_caffe.layers.deconvolution as deconvolution_module  # registers Deconvolution
@@ -149,10 +149,7 @@ def test_several_bottoms_share_the_weights_and_accumulate_their_gradients():
 ])
 def test_few_input_pixels_take_gemm_col2im_with_conv_transpose_results(body, shape, takes_im2col, monkeypatch,
                                                                        generator):
-    calls = []
-    operator = deconvolution_module.im2col_conv_transpose2d
-    monkeypatch.setattr(deconvolution_module, "im2col_conv_transpose2d",
-                        lambda *args: calls.append(1) or operator(*args))
+    calls = count_calls(monkeypatch, deconvolution_module, "im2col_conv_transpose2d")
     layer = make_layer(body + ' weight_filler { type: "gaussian" std: 0.5 } bias_filler { type: "gaussian" }')
     layer.setup([shape])
     assert layer.takes_im2col_gemm(shape) == takes_im2col
