@@ -8,7 +8,10 @@ Builds the Solver of benchmarks/bench_train.py (prototxt/msfnet_train.prototxt a
 learnable blobs, 51.4 M parameters; the rule's settings as in the demo's solver) without running the net: each
 round gives every parameter the same fixed random gradient (a copy, not timed), then times one apply_update
 with the fused path and one with the reference path, alternating which goes first. Both paths give the same
-bits, so they can take turns on one Solver.
+bits, so they can take turns on one Solver. After each fused update it also times the Solver's check that every
+parameter is finite (``stop_on_nonfinite``, run once per training iteration), reported against the fused update;
+and at the end one snapshot (the three files written as one group, with their SHA-256 digests) against the
+digests alone over the same bytes.
 
 Prints the machine line (msfnet_caffe.timing.describe_machine), the load average before and after, the min and
 median seconds of each path and the ratio of the medians; the bytes the fused pass must move (weight, gradient
@@ -18,6 +21,8 @@ same run. Never asserts, always exits 0.
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import hashlib
 import os
 import statistics
 import tempfile
@@ -93,13 +98,32 @@ def main() -> None:
         solver.iter += 1
         return seconds
 
+    def finite_check() -> float:
+        start = time.perf_counter()
+        solver._check_finite_parameters()
+        return time.perf_counter() - start
+
     update(True)
     update(False)
+    finite_check()
     times: dict[bool, list[float]] = {True: [], False: []}
+    checks: list[float] = []
     for round_index in range(args.rounds):
         order = (True, False) if round_index % 2 == 0 else (False, True)
         for fused in order:
             times[fused].append(update(fused))
+        checks.append(finite_check())
+    with tempfile.TemporaryDirectory() as directory:
+        solver.spec = dataclasses.replace(solver.spec, snapshot_prefix=f"{directory}/snap")
+        start = time.perf_counter()
+        files = solver.snapshot()
+        snapshot_s = time.perf_counter() - start
+        contents = [Path(name).read_bytes() for name in (files.caffemodel, files.solverstate, files.resume_state)]
+        start = time.perf_counter()
+        for data in contents:
+            hashlib.sha256(data).hexdigest()
+        digest_s = time.perf_counter() - start
+        snapshot_bytes = sum(len(data) for data in contents)
     copy = measure_copy()
     print(f"after: {load_average()}")
     # Weight, gradient and histories: each read once and written once by the fused pass.
@@ -113,6 +137,11 @@ def main() -> None:
               f"over {len(times[fused])}")
     ratio = statistics.median(times[False]) / statistics.median(times[True])
     print(f"  reference / fused (medians): {ratio:.1f}x")
+    check_ratio = statistics.median(checks) / statistics.median(times[True])
+    print(f"  finite-parameter check: {min(checks):.4f} s (min), {statistics.median(checks):.4f} s (median): "
+          f"{check_ratio:.2f}x the fused update (medians)")
+    print(f"  snapshot ({snapshot_bytes / 1e6:.0f} MB in 3 files, one group with digests): {snapshot_s:.2f} s; "
+          f"the SHA-256 digests alone over the same bytes {digest_s:.2f} s ({digest_s / snapshot_s:.0%})")
     print(f"  fused pass moves {arrays} arrays x 2 x 4 B = {8 * arrays} B per parameter "
           f"({8 * arrays * elements / 1e9:.2f} GB); at the copy bandwidth ({copy.gbytes_per_s:.1f} GB/s, measured "
           f"now) that is {floor_s:.3f} s: fused min = {min(times[True]) / floor_s:.2f}x floor")

@@ -65,6 +65,7 @@ __all__ = [
     "CaffeModelFormatError",
     "CaffeWeightsError",
     "SolverState",
+    "caffemodel_chunks",
     "decode_caffemodel",
     "decode_solverstate",
     "encode_caffemodel",
@@ -186,12 +187,16 @@ class SolverState:
     """A decoded ``SolverState``: ``iter`` (updates done), ``learned_net``
     (the ``.caffemodel`` the snapshot wrote), ``history`` (the solver's
     history blobs, e.g. SGD momentum, or Adam m for every parameter followed
-    by v for every parameter) and ``current_step`` (multistep position)."""
+    by v for every parameter) and ``current_step`` (multistep position). ``current_step_present`` is False for
+    a decoded file without the field (Caffe writes it, last, since 2015; older files and files cut just before
+    it lack it) and ``size`` the decoded file's byte count (None for a state made in memory)."""
 
     iter: int = 0
     learned_net: str = ""
     history: list[np.ndarray] = field(default_factory=list)
     current_step: int = 0
+    current_step_present: bool = True
+    size: int | None = None
     unknown_fields: list[tuple[int, bytes]] = field(default_factory=list)
     source: str = "<bytes>"
 
@@ -432,7 +437,7 @@ def read_caffemodel(path_or_bytes) -> CaffeModel:
 def decode_solverstate(data: bytes, source: str = "<bytes>") -> SolverState:
     """Decode the bytes of a ``SolverState`` (see :func:`read_solverstate`)."""
     reader = _reader(data, source)
-    state = SolverState(source=source)
+    state = SolverState(source=source, current_step_present=False, size=len(reader.data))
     blobs: list[_RawBlob] = []
     what = "SolverState"
     for item in reader.fields(0, len(reader.data), what, _STATE_FIELDS):
@@ -445,6 +450,7 @@ def decode_solverstate(data: bytes, source: str = "<bytes>") -> SolverState:
             blobs.append(_decode_blob(reader, item, f"{what} history blob {len(blobs)}"))
         elif number == 4:
             state.current_step = reader.int32(item, what + " current_step")
+            state.current_step_present = True
         else:
             state.unknown_fields.append((number, reader.raw(item)))
     for i, blob in enumerate(blobs):
@@ -606,7 +612,14 @@ def _iter_net_chunks(layers, name, write_diff, double) -> Iterator[bytes]:
 def encode_caffemodel(layers, name: str | None = None, *,
                       write_diff: bool = False, double: bool = False) -> bytes:
     """The bytes :func:`write_caffemodel` would write."""
-    return b"".join(_iter_net_chunks(layers, name, write_diff, double))
+    return b"".join(caffemodel_chunks(layers, name, write_diff=write_diff, double=double))
+
+
+def caffemodel_chunks(layers, name: str | None = None, *,
+                      write_diff: bool = False, double: bool = False) -> Iterator[bytes]:
+    """The bytes :func:`write_caffemodel` would write, in pieces of at most a layer each (for writing a large
+    model without holding it twice)."""
+    return _iter_net_chunks(layers, name, write_diff, double)
 
 
 def write_caffemodel(path, layers, name: str | None = None, *,

@@ -32,9 +32,10 @@ Eltwise, Scale, Dropout) the element count of their tops, every other layer 0.
 
 A file or an option that cannot be used (missing, prototxt syntax or schema error, layer error, unreadable or
 unfitting weights: every :class:`~msfnet_caffe.errors.MsfnetCaffeError`, and an OS error about a named file) prints
-one line ``msfnet-caffe: error: ...`` to stderr, without a traceback, and returns 1; any other exception is a bug
-and shows its traceback; usage errors exit with argparse's code 2. ``-v`` shows the net's INFO log (Caffe's setup
-lines) on stderr.
+one line ``msfnet-caffe: error: ...`` to stderr, without a traceback, and returns 1 (so does an OS error that names
+no file but says what the machine lacks: no space, quota, a file-size limit, an I/O error, a read-only file
+system); any other exception is a bug and shows its traceback; usage errors exit with argparse's code 2. ``-v``
+shows the net's INFO log (Caffe's setup lines) on stderr.
 
 ``msfnet-caffe train --solver S.prototxt [--weights W[,W2]] [--snapshot X.solverstate] [--gpu N|all|cpu]`` is
 Caffe's ``caffe train``; its logic is in :mod:`msfnet_caffe.train`.
@@ -47,6 +48,7 @@ the fork's demo script runs it) is :mod:`msfnet_caffe.deploy`.
 from __future__ import annotations
 
 import argparse
+import errno
 import logging
 import os
 import sys
@@ -161,11 +163,11 @@ def _cmd_train(args: argparse.Namespace, out) -> None:
           else args.snapshot, gpu=args.gpu,
           sigint_effect=args.sigint_effect, sighup_effect=args.sighup_effect,
           sigterm_effect=args.sigterm_effect, progress=args.progress,
-          quiet=args.quiet, collective_timeout=args.collective_timeout)
+          quiet=args.quiet, collective_timeout=args.collective_timeout, nonfinite_effect=args.nonfinite_effect)
 
 
 def _add_train_command(commands) -> None:
-    from msfnet_caffe.train import EFFECTS
+    from msfnet_caffe.train import EFFECTS, NONFINITE_EFFECTS
 
     train = commands.add_parser("train", help="train a net with a Caffe solver (as caffe train)",
                                 description="Train as Caffe's 'caffe train' does: Caffe's log lines on stderr, "
@@ -185,6 +187,9 @@ def _add_train_command(commands) -> None:
     train.add_argument("--sigterm_effect", "--sigterm-effect", choices=list(EFFECTS), default="stop",
                        help="what SIGTERM (kill, timeout, a scheduler's preemption) does (default: stop, with a "
                             "snapshot as for SIGINT; not in Caffe)")
+    train.add_argument("--nonfinite_effect", "--nonfinite-effect", choices=list(NONFINITE_EFFECTS), default="stop",
+                       help="what a loss or parameter that is inf or NaN does: stop (the default: exit 1 naming the "
+                            "iteration and layer, no snapshot of that state) or none (train on, as Caffe does)")
     train.add_argument("--collective_timeout", "--collective-timeout", type=float, metavar="MINUTES",
                        help="under torchrun: how long a rank waits for the others, e.g. during rank 0's test passes "
                             "(default: torch's, 30 min for gloo, 10 for NCCL)")
@@ -632,6 +637,11 @@ def _build_parser(prog: str = PROG, adders=_COMMAND_ADDERS) -> argparse.Argument
     return parser
 
 
+# OS errors that say what the machine lacks (space, quota, a file-size limit, a working disk, a writable file
+# system), not what the program got wrong: one line even when the error names no file.
+_ENVIRONMENT_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EIO, errno.EROFS})
+
+
 def _report(error: BaseException) -> int:
     message = " ".join(str(error).split("\n")) or type(error).__name__
     print(f"{PROG}: error: {message}", file=sys.stderr)
@@ -672,7 +682,7 @@ def _run(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> int:
     except MsfnetCaffeError as error:
         return _report(error)
     except OSError as error:
-        if error.filename is None:
+        if error.filename is None and error.errno not in _ENVIRONMENT_ERRNOS:
             raise
         return _report(error)
     return status or 0

@@ -119,12 +119,16 @@ def _check_layer(source: str, layer: CaffeLayer, params: list[torch.nn.Parameter
     return arrays
 
 
-def copy_from(net, path_or_model) -> CopySummary:
+def copy_from(net, path_or_model, *, complete: str | None = None) -> CopySummary:
     """Caffe's ``Net::CopyTrainedLayersFrom``: copies the blobs of the file's layers into the net's layers of
     the same name (see the module docstring for the rules). ``path_or_model``: a path, the file's bytes or a
     :class:`CaffeModel`. Raises :class:`CaffeModelFormatError` for an unreadable file (and OSError when it
     cannot be opened), :class:`CaffeWeightsError` for blobs that do not fit the net; the net is left unchanged
-    on any error."""
+    on any error.
+
+    ``complete`` (beyond Caffe, for a resume, whose weights file must be the snapshot of this very net): the
+    file must hold every net layer that has blobs, else a CaffeWeightsError names the missing layers and says
+    why they are needed (``complete`` is the reason: what the file is for)."""
     model = path_or_model if isinstance(path_or_model, CaffeModel) else read_caffemodel(
         os.fspath(path_or_model) if isinstance(path_or_model, os.PathLike) else path_or_model)
     # Name -> index of the first net layer of that name (Caffe's linear search stops at the first).
@@ -152,6 +156,17 @@ def copy_from(net, path_or_model) -> CopySummary:
         arrays = _check_layer(model.source, layer, params, _layer_words(layer, index, target))
         log.info("Copying source layer %s", layer.name)
         plan.append((layer.name, params, arrays))
+    missing_words = []
+    for index, (name, layer) in enumerate(zip(net.layer_names, net.layers)):
+        if len(layer.blobs) and index not in targets:
+            summary.missing.append(name)
+            missing_words.append(name or f"{_net_layer_words(index, layer)} (without a name)")
+    if complete is not None and missing_words:
+        more = f" and {len(missing_words) - 8} more" if len(missing_words) > 8 else ""
+        raise CaffeWeightsError(
+            f"{model.source}: has no weights for {len(missing_words)} of the net's layers with parameters "
+            f"({', '.join(map(repr, missing_words[:8]))}{more}; the file holds {len(model.layers)} layers); "
+            f"{complete}")
     with torch.no_grad():
         for name, params, arrays in plan:
             if callable(arrays):
@@ -161,11 +176,8 @@ def copy_from(net, path_or_model) -> CopySummary:
                     param.copy_(torch.from_numpy(np.ascontiguousarray(array)).to(param.dtype))
             if params and name not in summary.copied:
                 summary.copied.append(name)
-    for index, (name, layer) in enumerate(zip(net.layer_names, net.layers)):
-        if len(layer.blobs) and index not in targets:
-            log.info("Layer %s is not in %s: it keeps its initialisation",
-                     name or f"{_net_layer_words(index, layer)} (without a name)", model.source)
-            summary.missing.append(name)
+    for words in missing_words:
+        log.info("Layer %s is not in %s: it keeps its initialisation", words, model.source)
     return summary
 
 

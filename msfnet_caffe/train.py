@@ -17,6 +17,17 @@
 - ``--snapshot X.solverstate`` restores (weights, history, iteration, and the side file's RNG / data state);
 - then ``Solve()``, logging ``Starting Optimization`` and ``Optimization Done.``.
 
+Beyond Caffe, for runs that must not end in a wrong state:
+
+- the run holds the lock of its ``snapshot_prefix`` (:class:`~msfnet_caffe.solver.SnapshotPrefixLock`, an
+  advisory ``flock`` on ``<prefix>.lock``) from before iteration 0 to its end: a second run with the same prefix
+  stops at its start, naming the first; holding it, the run removes the temporary files that killed snapshot
+  writers of this prefix left (``.<prefix>_iter_N.*.tmp``);
+- ``nonfinite_effect`` (``--nonfinite_effect``): ``stop`` (the default) ends the run with a
+  :class:`~msfnet_caffe.solver.DivergenceError` at the first loss or parameter that is inf or NaN, before any
+  snapshot of that state; ``none`` trains on, as Caffe does;
+- however the run ends (an error included), its data workers end with it.
+
 Data-parallel under ``torchrun`` (``RANK``, ``WORLD_SIZE``, ... set; see
 :mod:`msfnet_caffe.solver.distributed`): with more than one rank, the process group is initialised (NCCL on
 CUDA, gloo on the CPU), rank ``local_rank`` of a node uses ``cuda:local_rank`` (``--gpu all`` or the solver's
@@ -56,19 +67,23 @@ from msfnet_caffe.progress import StatusLine, duration
 from msfnet_caffe.solver import (
     DataParallelGroup,
     LaunchEnvironment,
+    SnapshotPrefixLock,
     Solver,
     SolverAction,
     SolverError,
     read_solver_parameter,
+    remove_stale_temporaries,
     select_device,
 )
 
-__all__ = ["EFFECTS", "GlogFormatter", "ProgressLine", "SignalHandler", "train"]
+__all__ = ["EFFECTS", "NONFINITE_EFFECTS", "GlogFormatter", "ProgressLine", "SignalHandler", "train"]
 
 log = logging.getLogger("msfnet_caffe.train")
 
 # caffe.cpp's -sigint_effect / -sighup_effect values.
 EFFECTS = {"stop": SolverAction.STOP, "snapshot": SolverAction.SNAPSHOT, "none": SolverAction.NONE}
+# --nonfinite_effect: whether a loss or parameter that is inf or NaN stops the run (Solver.stop_on_nonfinite).
+NONFINITE_EFFECTS = {"stop": True, "none": False}
 
 
 class GlogFormatter(logging.Formatter):
@@ -219,7 +234,7 @@ def train(solver: str, *, weights: Sequence[str] = (), snapshot: str | None = No
           sigint_effect: str = "stop", sighup_effect: str = "snapshot", sigterm_effect: str = "stop",
           signals: SignalHandler | None = None, progress: bool | None = None, quiet: bool = False,
           stream: TextIO | None = None, collective_timeout: float | None = None,
-          callbacks: Sequence[Callable[[Solver], None]] = ()) -> Solver:
+          callbacks: Sequence[Callable[[Solver], None]] = (), nonfinite_effect: str = "stop") -> Solver:
     """Runs ``caffe train`` (see the module docstring) and returns the solver after ``Solve()``.
 
     ``weights``: weights files (each may be a comma-separated list); ``snapshot``: a ``.solverstate`` to resume;
@@ -228,9 +243,13 @@ def train(solver: str, *, weights: Sequence[str] = (), snapshot: str | None = No
     progress line go (default stderr). Under torchrun this is one rank of a data-parallel run;
     ``collective_timeout``: minutes a rank waits in a collective (torch's default when None).
     ``callbacks``: called with the solver after every iteration, after the progress line's update, on every
-    rank (the demo's time projection is one).
+    rank (the demo's time projection is one). ``nonfinite_effect``: ``stop`` or ``none`` (see the module
+    docstring).
     """
     stream = stream if stream is not None else sys.stderr
+    if nonfinite_effect not in NONFINITE_EFFECTS:
+        raise UsageError(f"Invalid effect \"{nonfinite_effect}\" was specified for nonfinite_effect (known: "
+                         f"{', '.join(NONFINITE_EFFECTS)})")
     if snapshot and weights:
         raise SolverError("Give a snapshot to resume training or weights to finetune but not both.")
     if collective_timeout is not None and not collective_timeout > 0:
@@ -253,7 +272,14 @@ def train(solver: str, *, weights: Sequence[str] = (), snapshot: str | None = No
                 parallel = DataParallelGroup.from_torchrun(device, environment=launch, timeout=timeout)
                 cleanup.callback(parallel.close)
             _device_lines(device, parallel)
-            model = Solver(spec, device=device, weights=[] if snapshot or weights else None, parallel=parallel)
+            model = Solver(spec, device=device, weights=[] if snapshot or weights else None, parallel=parallel,
+                           stop_on_nonfinite=NONFINITE_EFFECTS[nonfinite_effect])
+            # However the run ends, its data workers end with it (an error included: a loader left open would
+            # otherwise be joined at interpreter exit).
+            cleanup.callback(model.close)
+            if rank == 0:  # the rank that writes snapshots
+                cleanup.enter_context(SnapshotPrefixLock(spec.snapshot_prefix))
+                remove_stale_temporaries(spec.snapshot_prefix)
             if show_progress:
                 line = ProgressLine(stream, spec.params.max_iter, in_place=in_place)
                 model.callbacks.append(line.update)

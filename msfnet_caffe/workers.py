@@ -13,7 +13,10 @@ through this module, for three rules:
 - **They end with their owner, however it ends** (SIGKILL included): :func:`watch_parent`, called first in every
   worker, ends the worker within about a second of its owner's end. A fork server's children are not the
   owner's children (``PR_SET_PDEATHSIG`` would watch the server, and the server stays alive as long as its
-  children do), so the worker watches the owner's process itself (a pidfd where Linux has one).
+  children do), so the worker watches the owner's process itself (a pidfd where Linux has one). Nor does an
+  owner wait for them when it exits with a loader still open (an error ended its run before the loader's
+  ``close()``): :func:`end_workers_at_exit` kills them first, since they ignore the SIGTERM that multiprocessing
+  would stop them with.
 - **A worker that fails reports why.** :class:`Deferred` objects are what workers receive instead of the
   project's own functions and objects: this module imports nothing but the standard library, so a worker can
   always unpickle them, and the import of the real code happens inside the call, where a failure (a broken
@@ -25,6 +28,7 @@ too (WorkerError is one of the project's errors); keep it so.
 """
 from __future__ import annotations
 
+import atexit
 import concurrent.futures
 import importlib
 import multiprocessing
@@ -43,7 +47,8 @@ from typing import Any
 
 from msfnet_caffe.errors import MsfnetCaffeError
 
-__all__ = ["Deferred", "WorkerError", "parallel_map", "start_worker", "watch_parent", "worker_context"]
+__all__ = ["Deferred", "WorkerError", "end_workers_at_exit", "parallel_map", "start_worker", "watch_parent",
+           "worker_context"]
 
 # Modules the fork server imports once: the first leaves SIGTERM / SIGHUP to the owner (see there), the other
 # saves each worker from importing torch and OpenCV again.
@@ -52,6 +57,7 @@ FORKSERVER_PRELOAD = ["msfnet_caffe._forkserver_preload", "msfnet_caffe.data.str
 # The folder holding the msfnet_caffe package this process runs (site-packages, or a source checkout).
 _PACKAGE_PARENT = str(Path(__file__).resolve().parent.parent)
 _FORKSERVER_LOCK = threading.Lock()
+_EXIT_HANDLER_REGISTERED = False
 
 
 class WorkerError(MsfnetCaffeError, RuntimeError):
@@ -75,6 +81,7 @@ def worker_context() -> multiprocessing.context.BaseContext:
 
     The server is started with the current directory set, for the few milliseconds of its start, to the folder
     holding this process's ``msfnet_caffe``, so that the modules it preloads are this process's own."""
+    _register_exit_handler()
     if "forkserver" not in multiprocessing.get_all_start_methods():
         return multiprocessing.get_context("spawn")
     context = multiprocessing.get_context("forkserver")
@@ -89,6 +96,35 @@ def worker_context() -> multiprocessing.context.BaseContext:
         finally:
             os.chdir(previous)
     return context
+
+
+def _register_exit_handler() -> None:
+    """Registers :func:`end_workers_at_exit` once, at the first :func:`worker_context`: after
+    ``multiprocessing.util`` registered its own exit handler, so that ours runs first (atexit runs in reverse
+    order of registration)."""
+    global _EXIT_HANDLER_REGISTERED
+    with _FORKSERVER_LOCK:
+        if not _EXIT_HANDLER_REGISTERED:
+            import multiprocessing.util  # noqa: F401  (its handler first, so that ours runs before it)
+
+            atexit.register(end_workers_at_exit)
+            _EXIT_HANDLER_REGISTERED = True
+
+
+def end_workers_at_exit(timeout: float = 5.0) -> None:
+    """Kills (SIGKILL) this process's daemonic children that are still alive, and reaps them.
+
+    Run at interpreter exit, before multiprocessing's own handler, which would stop them with SIGTERM and then
+    join them without a limit: the workers ignore SIGTERM (:func:`start_worker`), so a data loader left open
+    (an error ended the training before its ``close()``) would hold the exit for ever. The only daemonic
+    children of the project's processes are data workers, whose owner is ending anyway."""
+    for child in multiprocessing.active_children():
+        if child.daemon:
+            child.kill()
+    deadline = time.monotonic() + timeout
+    for child in multiprocessing.active_children():
+        if child.daemon:
+            child.join(max(0.0, deadline - time.monotonic()))
 
 
 def _alive(pid: int) -> bool:

@@ -20,14 +20,28 @@ def default_signals() -> None:
         signal.signal(signum, signal.SIG_DFL)
 
 
+def limited(file_size: int | None = None):
+    """A preexec_fn: :func:`default_signals`, and with ``file_size`` the limit on the size of any file the
+    child writes (RLIMIT_FSIZE, as ``prlimit --fsize``: a write past it fails with EFBIG, since Python ignores
+    SIGXFSZ)."""
+    def start() -> None:
+        default_signals()
+        if file_size is not None:
+            import resource
+
+            resource.setrlimit(resource.RLIMIT_FSIZE, (file_size, file_size))
+    return start
+
+
 class Command:
     """``python -m <args>`` started in ``cwd`` with stderr read by a thread; :meth:`wait_for` waits for a line."""
 
-    def __init__(self, args: list[str], cwd: Path, env: dict | None = None, new_session: bool = False):
+    def __init__(self, args: list[str], cwd: Path, env: dict | None = None, new_session: bool = False,
+                 file_size_limit: int | None = None):
         # new_session: the command leads a process group of its own, which a test may signal as a whole.
         self.process = subprocess.Popen([sys.executable, "-m", *args], cwd=cwd, stderr=subprocess.PIPE,
-                                        stdout=subprocess.DEVNULL, text=True, preexec_fn=default_signals,
-                                        start_new_session=new_session,
+                                        stdout=subprocess.DEVNULL, text=True,
+                                        preexec_fn=limited(file_size_limit), start_new_session=new_session,
                                         env={**os.environ, "OMP_NUM_THREADS": "1", **(env or {})})
         self.lines: queue.Queue = queue.Queue()
         self.seen: list[str] = []

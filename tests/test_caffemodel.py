@@ -332,8 +332,10 @@ def test_exact_bytes_of_solverstate():
     back = decode_solverstate(expected)
     assert (back.iter, back.learned_net, back.current_step) == (3, "m", 1)
     assert same_bits(back.history[0], np.array([0.5], np.float32))
-    # current_step absent: its proto default 0.
+    assert back.current_step_present and back.size == len(expected)
+    # current_step absent: its proto default 0, and said so.
     assert decode_solverstate(b"\x08\x07").current_step == 0
+    assert not decode_solverstate(b"\x08\x07").current_step_present
     assert decode_solverstate(b"\x08\x07").iter == 7
 
 

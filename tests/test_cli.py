@@ -1,6 +1,7 @@
 """The msfnet-caffe command line: ``net`` on golden and handwritten nets, weights, and broken files."""
 from __future__ import annotations
 
+import errno
 import subprocess
 import sys
 from pathlib import Path
@@ -140,7 +141,9 @@ def test_project_errors_print_one_line_and_bugs_a_traceback(capsys, monkeypatch,
 
     # A project error, located or not, is one line and exit code 1, as is an OS error about a named file.
     for error in (LocatedError("a.prototxt:3:4", "bad thing", subject="layer 'x' (T)"), MissingFileError("n", "net"),
-                  PermissionError(13, "Permission denied", "w.caffemodel")):
+                  PermissionError(13, "Permission denied", "w.caffemodel"),
+                  # the machine's lack (space, a file-size limit), even where the error names no file
+                  OSError(errno.ENOSPC, "No space left on device"), OSError(errno.EFBIG, "File too large")):
         monkeypatch.setattr(net_module, "Net", failing(error))
         code, out, err = run(capsys, "net", "--model", str(tiny))
         assert code == 1 and out == "" and len(err.splitlines()) == 1, err

@@ -58,6 +58,17 @@ def test_multistep_advances_by_one_per_call_as_caffe():
     assert schedule.current_step == 2
 
 
+@pytest.mark.parametrize("policy, fields", [("multistep", "stepvalue: 3 stepvalue: 4 stepvalue: 9"),
+                                            ("step", "stepsize: 4"), ("fixed", ""), ("exp", "")])
+def test_step_reached_is_the_step_after_the_calls_before_an_iteration(policy, fields):
+    # What a snapshot at iteration k holds, for a solver state that lacks it.
+    spec = read_solver_parameter(f'net: "n"\nbase_lr: 1\ngamma: 0.5\nlr_policy: "{policy}"\n{fields}\n')
+    schedule = LearningRateSchedule(spec.params, spec.lr_policy)
+    for k in range(14):
+        assert schedule.step_reached(k) == schedule.current_step, k
+        schedule.rate(k)
+
+
 @pytest.mark.parametrize("policy, fields, k, expected", [
     ("inv", "gamma: 0.0001 power: 0.75", 10_000, 0.01 * (1 + 0.0001 * 10_000) ** -0.75),
     ("poly", "power: 2 max_iter: 100", 50, 0.01 * 0.25),

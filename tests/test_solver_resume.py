@@ -4,6 +4,7 @@ errors; the solver's action requests (what SIGINT / SIGHUP map to)."""
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import logging
 import os
@@ -130,7 +131,10 @@ def test_snapshot_files_and_side_file(folder):
     model = read_caffemodel(files.caffemodel)
     assert model.name == "noisy" and model.layer_names == solver.net.layer_names
     side = json.loads((folder / files.resume_state).read_text())
-    assert side["format"] == "msfnet-caffe resume state" and side["version"] == 1 and side["iter"] == 4
+    assert side["format"] == "msfnet-caffe resume state" and side["version"] == 2 and side["iter"] == 4
+    for role, name in (("caffemodel", files.caffemodel), ("solverstate", files.solverstate)):
+        data = (folder / name).read_bytes()
+        assert side["files"][role] == {"path": name, "bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
     assert set(side["nets"]) == {"train", "test#0"}
     assert side["nets"]["train"]["data"] == {"data": {"count": 4}}
     assert side["nets"]["test#0"]["data"] == {"data": {"count": 4}}  # tests at iterations 0 and 3, 2 batches each

@@ -10,21 +10,7 @@ import time
 
 import pytest
 from subprocess_helpers import Command, descendants, still_running, wait_until_gone
-
-from msfnet_caffe.data.synthetic import generate
-
-# A StereoData-fed net whose data layer loads in worker processes.
-NET = """name: "tiny_stereo"
-layer {{ name: "data" type: "StereoData" top: "left" top: "right" top: "disp"
-  stereo_data_param {{ dataset: SYNTHETIC root: "{root}" batch_size: 1 crop_height: 32 crop_width: 64
-                      shuffle: true seed: 5 num_workers: {workers} }} }}
-layer {{ name: "scale" type: "Power" bottom: "left" top: "left_s" power_param {{ scale: 0.00392157 }} }}
-layer {{ name: "ignore" type: "Silence" bottom: "right" }}
-layer {{ name: "conv" type: "Convolution" bottom: "left_s" top: "pred"
-  convolution_param {{ num_output: 1 kernel_size: 3 pad: 1 weight_filler {{ type: "msra" }} }} }}
-layer {{ name: "loss" type: "L1Loss" bottom: "pred" bottom: "disp" top: "loss"
-  l1_loss_param {{ normalize_by_num_entries: true }} }}
-"""
+from training_helpers import STEREO_NET, make_synthetic_set
 
 SOLVER = """net: "net.prototxt"
 type: "Adam"
@@ -41,12 +27,12 @@ solver_mode: CPU
 @pytest.fixture(scope="module")
 def synthetic_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("synthetic")
-    generate(root, train=4, test=1, height=64, width=128, seed=2, workers=1)
+    make_synthetic_set(root)
     return root
 
 
 def training_folder(tmp_path, synthetic_root, workers: int):
-    (tmp_path / "net.prototxt").write_text(NET.format(root=synthetic_root, workers=workers))
+    (tmp_path / "net.prototxt").write_text(STEREO_NET.format(root=synthetic_root, workers=workers))
     (tmp_path / "solver.prototxt").write_text(SOLVER)
     return tmp_path
 

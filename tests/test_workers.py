@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import pytest
+from subprocess_helpers import default_signals, wait_until_gone
 
 from msfnet_caffe.data.synthetic import generate
 from msfnet_caffe.workers import Deferred, WorkerError, parallel_map
@@ -128,3 +129,30 @@ def test_workers_import_the_owner_s_package_not_the_one_in_the_current_directory
     result = subprocess.run([sys.executable, str(script)], cwd=fake, capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "[True, True, True, True]"
+
+
+def test_an_owner_that_exits_with_a_data_loader_open_does_not_wait_for_its_workers(tmp_path):
+    # An error that ends a run before the loader's close() leaves the workers running at interpreter exit, where
+    # multiprocessing stops daemonic children with SIGTERM (which the workers ignore) and joins them.
+    generate(tmp_path / "synthetic", train=3, test=1, height=16, width=32, seed=1, workers=1)
+    script = tmp_path / "owner.py"
+    script.write_text(textwrap.dedent(f"""
+        import sys
+        from msfnet_caffe.data.datasets import SyntheticStereo
+        from msfnet_caffe.data.stream import StereoBatches
+
+        if __name__ == "__main__":
+            batches = StereoBatches(SyntheticStereo({str(tmp_path / "synthetic")!r}), 1, num_workers=2)
+            batches.next()
+            batches.cycle = batches  # only the collector at exit would free it
+            print(*(worker.pid for worker in batches._iterator._workers), flush=True)
+            sys.exit(3)
+    """))
+    start = time.monotonic()
+    result = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True,
+                            timeout=120, preexec_fn=default_signals)
+    assert result.returncode == 3, result.stderr
+    assert time.monotonic() - start < 60
+    workers = {int(pid) for pid in result.stdout.split()}
+    assert len(workers) == 2
+    assert not wait_until_gone(workers, timeout=5)

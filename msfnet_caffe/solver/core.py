@@ -14,9 +14,10 @@ clip (global L2 norm of all diffs > clip_gradients → every diff × clip / norm
 local_decay = weight_decay · decay_mult, skipped when 0), the rule's update with local_rate = rate · lr_mult,
 and ``w −= update`` for all (per parameter either in one pass of the fused C++ kernel or by the reference path
 of whole-tensor torch operations, with the same bits: see ``fused_update`` in :class:`Solver`); ``iter += 1``;
-snapshot when ``iter % snapshot == 0`` or asked to; stop when asked. ``solve()`` is ``Solver::Solve``: restore
-if given, step to ``max_iter``, snapshot after training (unless the last periodic snapshot was at that
-iteration), a final forward-only display and test.
+snapshot when ``iter % snapshot == 0`` or asked to; stop when asked. Beyond Caffe, a loss or parameters that are
+not finite stop the run with a :class:`DivergenceError` (``stop_on_nonfinite``). ``solve()`` is
+``Solver::Solve``: restore if given, step to ``max_iter``, snapshot after training (unless the last periodic
+snapshot was at that iteration), a final forward-only display and test.
 
 Inputs: a net whose blobs are fed from outside (Input layers, net inputs) needs ``train_feed(iteration,
 pass_index)`` / ``test_feed(test_net_id, test_iteration)`` returning the tensors by name; DummyData and data
@@ -47,7 +48,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from msfnet_caffe.caffemodel import SolverState, read_solverstate, write_caffemodel, write_solverstate
+from msfnet_caffe.atomic import FileGroup
+from msfnet_caffe.caffemodel import SolverState, caffemodel_chunks, encode_solverstate, read_solverstate
 from msfnet_caffe.device import select_device as _select_device
 from msfnet_caffe.errors import MsfnetCaffeError
 from msfnet_caffe.net import Net
@@ -60,14 +62,16 @@ from .lr_policy import LearningRateSchedule
 from .parameter import NetSource, SolverMode, SolverSpec, read_solver_parameter
 from .resume_state import (
     apply_resume_state,
+    check_resume_iteration,
+    check_snapshot_files,
+    encode_resume_state,
     load_resume_state,
     local_resume_state,
     resume_state_path,
-    write_resume_state,
 )
 
-__all__ = ["Feed", "SnapshotFiles", "Solver", "SolverAction", "SolverError", "TestFeed", "cpp_float",
-           "select_device"]
+__all__ = ["DivergenceError", "Feed", "SnapshotFiles", "Solver", "SolverAction", "SolverError", "TestFeed",
+           "cpp_float", "select_device"]
 
 log = logging.getLogger("msfnet_caffe.solver")
 
@@ -80,6 +84,11 @@ TestFeed = Callable[[int, int], Mapping[str, torch.Tensor]]
 
 class SolverError(MsfnetCaffeError, ValueError):
     """A solver that cannot be set up or restored (the message names the file, net, layer or blob)."""
+
+
+class DivergenceError(SolverError):
+    """Training produced values that are not finite (a loss or parameters that are inf or NaN); the message
+    names the iteration and the first layer where they are."""
 
 
 class SolverAction(enum.Enum):
@@ -97,6 +106,14 @@ class SnapshotFiles:
     caffemodel: str
     solverstate: str
     resume_state: str
+
+
+def _nonfinite_count(what: str, tensor: torch.Tensor) -> str:
+    """``parameter 0 has 12 of 27 values non-finite (inf, nan)``."""
+    values = tensor.detach()
+    nan, inf = int(torch.isnan(values).sum()), int(torch.isinf(values).sum())
+    kinds = ", ".join(kind for kind, count in (("inf", inf), ("nan", nan)) if count)
+    return f"{what} has {nan + inf} of {values.numel()} values non-finite ({kinds})"
 
 
 def cpp_float(value) -> str:
@@ -143,21 +160,27 @@ class Solver:
             :meth:`apply_update`: the update value on the fused path (as Caffe's diff does), the regularised
             gradient on the reference path; the update values of the last iteration are in both cases what a
             ``snapshot_diff`` snapshot writes.
+        stop_on_nonfinite: beyond Caffe, which trains on from inf and NaN to the end and snapshots them: a loss
+            that is not finite (checked before the update) or a learnable parameter that is not finite after it
+            raises :class:`DivergenceError`, naming the iteration and the first layer (in forward order) whose
+            parameters or tops hold such values, before any snapshot of that state. False: Caffe's behaviour.
+            The parameter check costs one pass over the parameters per iteration (``torch.isfinite``).
 
     Attributes: ``spec``, ``net``, ``test_nets``, ``iter`` (updates done), ``current_step``, ``history`` (the
     rule's history blobs, Caffe's order), ``smoothed_loss``, ``test_scores`` (the last test's mean scores per
-    test net: a list of (output name, value)), ``requested_early_exit``, ``parallel``, ``fused_update`` (may be
-    switched between iterations).
+    test net: a list of (output name, value)), ``requested_early_exit``, ``parallel``, ``fused_update`` and
+    ``stop_on_nonfinite`` (both may be switched between iterations).
     """
 
     def __init__(self, solver: str | os.PathLike | Message | SolverSpec, *, train_feed: Feed | None = None,
                  test_feed: TestFeed | None = None, device: torch.device | str | None = None,
                  weights: Sequence[str] | None = None, parallel: DataParallelGroup | None = None,
-                 fused_update: bool = True):
+                 fused_update: bool = True, stop_on_nonfinite: bool = True):
         self.spec = solver if isinstance(solver, SolverSpec) else read_solver_parameter(solver)
         p = self.spec.params
         self.parallel = parallel
         self.fused_update = fused_update
+        self.stop_on_nonfinite = stop_on_nonfinite
         log.info("Initializing solver from parameters: \n%s", to_text(self.spec.message).rstrip("\n"))
         self._on_main(self._check_snapshot_prefix)  # only rank 0 writes snapshots
         self.device = torch.device(device) if device is not None else select_device(None, self.spec)
@@ -195,6 +218,7 @@ class Solver:
         self._losses: list[f32] = []
         self._iterations_last = 0
         self._diffs: list[torch.Tensor] | None = None
+        self._rate = 0.0  # the last update's
         self.test_scores: list[list[tuple[str, float]]] = [[] for _ in self.test_nets]
         self.requested_early_exit = False
         self._snapshot_requested_in_test = False
@@ -374,7 +398,11 @@ class Solver:
                 timer = time.perf_counter()
                 self._iterations_last = self.iter
                 self._log_outputs(self.net, "Train", self._train_output_values())
+            if self.stop_on_nonfinite and not np.isfinite(loss):
+                raise DivergenceError(self._nonfinite_forward(loss))
             self.apply_update()
+            if self.stop_on_nonfinite:
+                self._check_finite_parameters()
             self.iter += 1
             request = self._requested_action() if self.parallel is None else SolverAction(request_value)
             if (p.snapshot and self.iter % p.snapshot == 0) or request is SolverAction.SNAPSHOT:
@@ -427,7 +455,7 @@ class Solver:
         if self.parallel is not None:
             self.parallel.average_gradients([info.parameter for info in self.learnable
                                              if info.parameter.requires_grad])
-        rate = self.learning_rate()
+        rate = self._rate = self.learning_rate()
         if p.display and self.iter % p.display == 0:
             log.info("Iteration %d, lr = %s", self.iter, cpp_float(rate))
         with torch.no_grad():
@@ -457,6 +485,50 @@ class Solver:
                 if index not in on_fused_path:
                     info.parameter.sub_(updates[index])  # Net::Update: data -= diff
         self._diffs = updates
+
+    _NONFINITE_ADVICE = ("the run is stopped without a snapshot of this state (earlier snapshots are kept); a lower "
+                         "base_lr or clip_gradients may help; --nonfinite_effect none trains on, as Caffe does")
+
+    def _nonfinite_forward(self, loss: f32) -> str:
+        """The message of a non-finite loss at this iteration: the first layer (in forward order) with a
+        non-finite parameter or top, from the last forward pass's blobs."""
+        where = "no layer's top or parameters hold non-finite values after the last pass"
+        for name, layer in zip(self.net.layer_names, self.net.layers):
+            found = self._nonfinite_parameter(name, layer)
+            for top in layer.spec.tops if found is None else ():
+                blob = self.net.blobs.get(top)
+                if (isinstance(blob, torch.Tensor) and blob.is_floating_point()
+                        and not bool(torch.isfinite(blob).all())):
+                    found = (f"the first layer with non-finite values is '{name}' ({layer.spec.type}): "
+                             f"{_nonfinite_count(f'top {top!r}', blob)}")
+                    break
+            if found is not None:
+                where = found
+                break
+        return f"iteration {self.iter}: the loss is {cpp_float(loss)}; {where}; {self._NONFINITE_ADVICE}"
+
+    @staticmethod
+    def _nonfinite_parameter(name: str, layer) -> str | None:
+        for index, blob in enumerate(layer.blobs):
+            if blob.is_floating_point() and not bool(torch.isfinite(blob).all()):
+                return (f"the first layer with non-finite values is '{name}' ({layer.spec.type}): "
+                        f"{_nonfinite_count(f'parameter {index}', blob)}")
+        return None
+
+    def _check_finite_parameters(self) -> None:
+        """After the update: every learnable parameter finite, else a DivergenceError naming the first layer
+        whose parameters are not. The sum of every parameter's sum is finite only if every value is (an inf or
+        a NaN carries through a sum), and it is one read-only pass (9x faster than ``isfinite``, which writes a
+        mask: ``benchmarks/bench_update.py``) with one device round trip; only a sum that is not finite (a NaN,
+        an inf, or finite values whose sum overflows) is followed by the exact check, blob by blob."""
+        checked = [info.parameter for info in self.learnable if info.parameter.requires_grad]
+        if not checked or bool(torch.isfinite(torch.stack([p.detach().sum() for p in checked]).sum())):
+            return
+        for name, layer in zip(self.net.layer_names, self.net.layers):
+            found = self._nonfinite_parameter(name, layer)
+            if found is not None:
+                raise DivergenceError(f"iteration {self.iter}: after the update (rate {cpp_float(self._rate)}), "
+                                      f"{found}; {self._NONFINITE_ADVICE}")
 
     def uses_fused_update(self, index: int, diff: torch.Tensor) -> bool:
         """Whether learnable parameter ``index``, with gradient ``diff``, is updated by the fused C++ kernel (see
@@ -580,20 +652,33 @@ class Solver:
         return self._on_main(lambda: self._write_snapshot(rank_states))
 
     def _write_snapshot(self, rank_states: list[dict] | None) -> SnapshotFiles:
+        """The three files, written as one :class:`~msfnet_caffe.atomic.FileGroup`: every file is written and
+        flushed before any is renamed into place, the ``.solverstate`` (what a resume names) last, so a failed
+        write leaves no file of this iteration and every earlier snapshot as it was."""
         model_filename = self._snapshot_filename(".caffemodel")
-        log.info("Snapshotting to binary proto file %s", model_filename)
-        layers = to_caffe_layers(self.net)
-        write_diff = self.spec.params.snapshot_diff
-        if write_diff:
-            self._attach_diffs(layers)
-        write_caffemodel(model_filename, layers, name=self.net.name or None, write_diff=write_diff)
         state_filename = self._snapshot_filename(".solverstate")
         side_filename = resume_state_path(state_filename)
-        write_resume_state(side_filename, self, model_filename, rank_states)
-        log.info("Snapshotting solver state to binary proto file %s", state_filename)
-        history = [h.detach().to("cpu", torch.float32) for h in self.history]
-        write_solverstate(state_filename, SolverState(iter=self.iter, learned_net=model_filename, history=history,
-                                                      current_step=self.current_step))
+        try:
+            with FileGroup() as files:
+                log.info("Snapshotting to binary proto file %s", model_filename)
+                layers = to_caffe_layers(self.net)
+                write_diff = self.spec.params.snapshot_diff
+                if write_diff:
+                    self._attach_diffs(layers)
+                model = files.add(model_filename, caffemodel_chunks(layers, name=self.net.name or None,
+                                                                    write_diff=write_diff))
+                log.info("Snapshotting solver state to binary proto file %s", state_filename)
+                history = [h.detach().to("cpu", torch.float32) for h in self.history]
+                state = files.add(state_filename, encode_solverstate(SolverState(
+                    iter=self.iter, learned_net=model_filename, history=history, current_step=self.current_step)),
+                    rename_last=True)
+                files.add(side_filename, encode_resume_state(side_filename, self, model_filename,
+                                                             {"caffemodel": model, "solverstate": state},
+                                                             rank_states))
+        except OSError as error:
+            raise SolverError(f"{error.filename}: cannot write the snapshot of iteration {self.iter}: "
+                              f"{error.strerror or error}; none of its files was written, earlier snapshots are "
+                              f"as they were") from None
         return SnapshotFiles(model_filename, state_filename, side_filename)
 
     def _attach_diffs(self, layers) -> None:
@@ -605,9 +690,11 @@ class Solver:
 
     def restore(self, state_file: str | os.PathLike) -> None:
         """Caffe's Restore of a ``.solverstate`` (written by Caffe or by this solver): iteration, weights
-        (``learned_net``, resolved against the current directory as Caffe does), ``current_step``, history;
-        then the side file when there is one. Data-parallel: rank 0 reads the files (they need to exist only
-        there) and every rank gets the same iteration, weights and history, and its own part of the side file."""
+        (``learned_net``, resolved against the current directory as Caffe does; every layer with parameters
+        must be in it), ``current_step``, history; then the side file when there is one, whose record of the
+        two files is checked before they are read (see :meth:`_restore_from_files`). Data-parallel: rank 0 reads
+        the files (they need to exist only there) and every rank gets the same iteration, weights and history,
+        and its own part of the side file."""
         path = os.fspath(state_file)
         side = self._on_main(lambda: self._restore_from_files(path))
         rank, world_size = 0, 1
@@ -622,11 +709,32 @@ class Solver:
             log.info("Restored the random-number and data-layer state from %s", side_path)
 
     def _restore_from_files(self, path: str) -> tuple[str, dict] | None:
-        """Restores the ``.solverstate`` here; returns (path, contents) of its side file, None without one."""
+        """Restores the ``.solverstate`` here; returns (path, contents) of its side file, None without one.
+
+        Beyond Caffe: the side file's record of the snapshot's files is checked first (a changed file is an
+        error naming it), the weights file must hold every layer of the net that has parameters, and a file
+        that ends early says so."""
         if path.endswith(".h5"):
             raise SolverError(f"{path}: HDF5 solver states are not supported (only BINARYPROTO .solverstate)")
+        side_path = resume_state_path(path)
+        side = load_resume_state(side_path) if os.path.isfile(side_path) else None
+        if side is not None:
+            files = {"solverstate": path}
+            learned_net = side.get("learned_net")
+            if isinstance(learned_net, str) and os.path.isfile(learned_net):
+                files["caffemodel"] = learned_net
+            check_snapshot_files(side_path, side, files)
         state = read_solverstate(path)
+        if side is not None:
+            check_resume_iteration(side_path, side, state.iter)
         if len(state.history) != len(self.history):
+            if state.size == 0:
+                raise SolverError(f"{path}: the file is empty (0 bytes): not a solver state, or one whose writing "
+                                  f"was cut off")
+            if not state.current_step_present and len(state.history) < len(self.history):
+                raise SolverError(f"{path}: the file is truncated: it ends after {len(state.history)} of the "
+                                  f"{len(self.history)} history blobs the {self.spec.type_name} solver of net "
+                                  f"'{self.net.name}' keeps, without the current_step field that Caffe writes last")
             raise SolverError(f"{path}: Incorrect length of history blobs: the file has {len(state.history)}, the "
                               f"{self.spec.type_name} solver of net '{self.net.name}' keeps {len(self.history)} "
                               f"({self.rule.histories} per learnable parameter, {len(self.learnable)} parameters)")
@@ -640,15 +748,21 @@ class Solver:
             if not os.path.isfile(state.learned_net):
                 raise SolverError(f"{path}: its learned_net '{state.learned_net}' does not exist (Caffe resolves it "
                                   f"against the current directory, {os.getcwd()})")
-            copy_from(self.net, state.learned_net)
+            copy_from(self.net, state.learned_net,
+                      complete=f"{path} is a snapshot of this net, which has them all: was it written for another "
+                               f"net, or was the weights file cut or replaced?")
         self.iter = state.iter
         self.schedule.current_step = state.current_step
+        if not state.current_step_present:
+            self.schedule.current_step = self.schedule.step_reached(self.iter)
+            log.warning("%s has no current_step (written by a Caffe before 2015, or cut just before its last field): "
+                        "the learning-rate step is taken from the schedule at iteration %d: %d", path, self.iter,
+                        self.schedule.current_step)
         log.info("SGDSolver: restoring history")
         with torch.no_grad():
             for history, saved in zip(self.history, state.history):
                 history.copy_(torch.from_numpy(np.ascontiguousarray(saved)).reshape(history.shape))
-        side = resume_state_path(path)
-        if os.path.isfile(side):
-            return side, load_resume_state(side, self.iter)
-        log.info("%s has no %s: random numbers and data layers start afresh (as in Caffe)", path, side)
+        if side is not None:
+            return side_path, side
+        log.info("%s has no %s: random numbers and data layers start afresh (as in Caffe)", path, side_path)
         return None

@@ -127,6 +127,18 @@ class LearningRateSchedule:
     def rate(self, iteration: int) -> float:
         return float(self._rate(int(iteration)))
 
+    def step_reached(self, iteration: int) -> int:
+        """The :attr:`current_step` after ``rate(0)`` ... ``rate(iteration - 1)``: what a snapshot at
+        ``iteration`` holds (for one that lacks it). ``multistep``: the stepvalues ≤ iteration − 1 (they
+        increase, so Caffe's ``if`` passes each once); ``step``: ⌊(iteration − 1) / stepsize⌋; else 0."""
+        if iteration <= 0:
+            return 0
+        if self.policy is LrPolicy.MULTISTEP:
+            return sum(1 for value in self.stepvalue if value <= iteration - 1)
+        if self.policy is LrPolicy.STEP:
+            return (iteration - 1) // self.stepsize
+        return 0
+
     def _fixed(self, k: int) -> f32:
         return self.base_lr
 

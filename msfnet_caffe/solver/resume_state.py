@@ -3,11 +3,16 @@
 Caffe's SolverState holds the iteration, the weights file, the history blobs and ``current_step``; a resumed
 Caffe run draws different random numbers and restarts its data readers. To make N + N iterations equal 2N bit
 for bit, every snapshot ``<prefix>_iter_<N>.solverstate`` gets a JSON companion ``<prefix>_iter_<N>.resume.json``
-(written atomically, before the ``.solverstate``), read back by ``Solver.restore`` when present::
+(the three files written together, the ``.solverstate`` renamed into place last: see ``Solver.snapshot``), read
+back by ``Solver.restore`` when present::
 
     {
-      "format": "msfnet-caffe resume state", "version": 1,
+      "format": "msfnet-caffe resume state", "version": 2,
       "iter": N, "learned_net": "<prefix>_iter_N.caffemodel",
+      "files": {
+        "caffemodel": {"path": "<prefix>_iter_N.caffemodel", "bytes": int, "sha256": "<hex>"},
+        "solverstate": {"path": "<prefix>_iter_N.solverstate", "bytes": int, "sha256": "<hex>"}
+      },
       "rng": {
         "torch": "<base64 of torch.get_rng_state()>",
         "torch_cuda": "<base64 of torch.cuda.get_rng_state(device)>" | null,
@@ -22,6 +27,11 @@ for bit, every snapshot ``<prefix>_iter_<N>.solverstate`` gets a JSON companion 
         }
       }
     }
+
+``"files"`` records the two Caffe files as the snapshot wrote them. Their formats carry no checksum, so a
+resume checks both against it (:func:`check_snapshot_files`) before it reads them: a file that was cut, changed
+or replaced by another run's since is an error naming it, not a run that goes on from damaged numbers. Version 1
+side files (written before the record) are read as before, without the check.
 
 A layer takes part in the data-state protocol by having both ``data_state() -> dict`` (JSON-serialisable) and
 ``load_data_state(state: dict)``. A real Caffe ``.solverstate`` has no side file: the run then continues with
@@ -39,22 +49,26 @@ from __future__ import annotations
 import base64
 import json
 import logging
+import os
 import random
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 import torch
 
-from msfnet_caffe.atomic import write_atomically
+from msfnet_caffe.atomic import FileRecord, file_record, write_atomically
 from msfnet_caffe.errors import MsfnetCaffeError
 
-__all__ = ["FORMAT", "VERSION", "ResumeStateError", "apply_resume_state", "load_resume_state", "local_resume_state",
+__all__ = ["FORMAT", "VERSION", "ResumeStateError", "apply_resume_state", "check_resume_iteration",
+           "check_snapshot_files", "encode_resume_state", "load_resume_state", "local_resume_state",
            "read_resume_state", "resume_state_path", "write_resume_state"]
 
 log = logging.getLogger("msfnet_caffe.solver")
 
 FORMAT = "msfnet-caffe resume state"
-VERSION = 1
+VERSION = 2
+READ_VERSIONS = (1, 2)
+SNAPSHOT_FILES = ("caffemodel", "solverstate")
 
 
 class ResumeStateError(MsfnetCaffeError, ValueError):
@@ -115,11 +129,16 @@ def local_resume_state(solver) -> dict:
     }
 
 
-def write_resume_state(path: str, solver, learned_net: str, rank_states: Sequence[dict] | None = None) -> None:
-    """Writes the side file of ``solver`` (its ``iter``, ``net``, ``test_nets``, ``device``) atomically;
-    ``rank_states``: every rank's :func:`local_resume_state`, in rank order, for a data-parallel run."""
+def encode_resume_state(path: str, solver, learned_net: str, files: Mapping[str, FileRecord],
+                        rank_states: Sequence[dict] | None = None) -> bytes:
+    """The side file of ``solver`` (its ``iter``, ``net``, ``test_nets``, ``device``) for ``path``: ``files``
+    the snapshot's ``"caffemodel"`` and ``"solverstate"`` as written; ``rank_states``: every rank's
+    :func:`local_resume_state`, in rank order, for a data-parallel run."""
     ranks = list(rank_states) if rank_states is not None else [local_resume_state(solver)]
-    state = {"format": FORMAT, "version": VERSION, "iter": solver.iter, "learned_net": learned_net, **ranks[0]}
+    state = {"format": FORMAT, "version": VERSION, "iter": solver.iter, "learned_net": learned_net,
+             "files": {role: {"path": files[role].path, "bytes": files[role].size, "sha256": files[role].sha256}
+                       for role in SNAPSHOT_FILES},
+             **ranks[0]}
     if len(ranks) > 1:
         state["world_size"] = len(ranks)
         state["other_ranks"] = ranks[1:]
@@ -127,24 +146,33 @@ def write_resume_state(path: str, solver, learned_net: str, rank_states: Sequenc
         text = json.dumps(state, allow_nan=False)
     except (TypeError, ValueError) as error:
         raise ResumeStateError(f"{path}: a layer's data_state() is not JSON-serialisable: {error}") from None
-    write_atomically(path, text.encode("utf-8"))
+    return text.encode("utf-8")
 
 
-def load_resume_state(path: str, iteration: int) -> dict:
-    """The side file's contents, checked: its format, version and iteration (that of the ``.solverstate``)."""
+def write_resume_state(path: str, solver, learned_net: str, files: Mapping[str, FileRecord],
+                       rank_states: Sequence[dict] | None = None) -> None:
+    """Writes :func:`encode_resume_state` to ``path`` atomically."""
+    write_atomically(path, encode_resume_state(path, solver, learned_net, files, rank_states))
+
+
+def load_resume_state(path: str, iteration: int | None = None) -> dict:
+    """The side file's contents, checked: its format, version and (unless None) its iteration, that of the
+    ``.solverstate``."""
     try:
         with open(path, encoding="utf-8") as file:
             state = json.load(file)
-    except json.JSONDecodeError as error:
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise ResumeStateError(f"{path}: not a resume state file ({error})") from None
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise ResumeStateError(f"{path}: not a resume state file (no \"format\": \"{FORMAT}\")")
-    if state.get("version") != VERSION:
+    version = state.get("version")
+    if isinstance(version, bool) or version not in READ_VERSIONS:
         raise ResumeStateError(f"{path}: resume state version {state.get('version')!r}, this program reads "
-                               f"version {VERSION}")
-    if state.get("iter") != iteration:
-        raise ResumeStateError(f"{path}: written at iteration {state.get('iter')}, but the solver state is at "
-                               f"iteration {iteration}")
+                               f"versions {', '.join(map(str, READ_VERSIONS))}")
+    if state["version"] >= 2:
+        _check_file_records(path, state.get("files"))
+    if iteration is not None:
+        check_resume_iteration(path, state, iteration)
     world_size = state.get("world_size", 1)
     others = state.get("other_ranks", [])
     if (not isinstance(world_size, int) or isinstance(world_size, bool) or world_size < 1
@@ -152,6 +180,51 @@ def load_resume_state(path: str, iteration: int) -> dict:
         raise ResumeStateError(f"{path}: world_size {world_size!r} does not fit the {len(others)} entries of "
                                f"other_ranks (one per rank after rank 0)")
     return state
+
+
+def check_resume_iteration(path: str, state: dict, iteration: int) -> None:
+    """A side file's iteration must be that of its ``.solverstate``."""
+    if state.get("iter") != iteration:
+        raise ResumeStateError(f"{path}: written at iteration {state.get('iter')}, but the solver state is at "
+                               f"iteration {iteration}")
+
+
+def _check_file_records(path: str, files) -> None:
+    ok = isinstance(files, dict) and all(
+        isinstance(files.get(role), dict) and isinstance(files[role].get("path"), str)
+        and isinstance(files[role].get("bytes"), int) and isinstance(files[role].get("sha256"), str)
+        for role in SNAPSHOT_FILES)
+    if not ok:
+        raise ResumeStateError(f"{path}: damaged \"files\" record (each of {', '.join(SNAPSHOT_FILES)} needs "
+                               f"\"path\", \"bytes\" and \"sha256\")")
+
+
+def check_snapshot_files(path: str, state: dict, files: Mapping[str, str]) -> None:
+    """Checks the snapshot's files (``files``: role → the path being resumed from, ``"solverstate"`` and,
+    when it exists, ``"caffemodel"``) against the side file's record of them (``path``: the side file, ``state``
+    its :func:`load_resume_state`); a version 1 side file has none. The first file whose size or SHA-256
+    differs is a ResumeStateError naming it."""
+    records = state.get("files")
+    if records is None:
+        log.info("%s has no record of its snapshot's files (written by an earlier version): they are not checked",
+                 path)
+        return
+    for role in SNAPSHOT_FILES:
+        if role not in files:
+            continue
+        name, record = files[role], records[role]
+        actual = file_record(name)
+        if actual.size != record["bytes"]:
+            difference = f"{actual.size} bytes, the snapshot wrote {record['bytes']}"
+        elif actual.sha256 != record["sha256"]:
+            difference = "its SHA-256 differs from the one recorded when the snapshot was written"
+        else:
+            continue
+        raise ResumeStateError(
+            f"{name}: changed since the snapshot of iteration {state.get('iter')} was written ({difference}; "
+            f"recorded in {path}): the file is damaged or another run wrote over it. Resume from another "
+            f"snapshot, or remove {os.path.basename(path)} to resume from the files as they are, without the check "
+            f"and with fresh random numbers")
 
 
 def read_resume_state(path: str, solver) -> None:
