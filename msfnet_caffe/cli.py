@@ -1,6 +1,7 @@
 """The ``msfnet-caffe`` command line (also ``python -m msfnet_caffe``).
 
-Commands: ``demo`` (the main job, :mod:`msfnet_caffe.demo`), ``net`` (below), ``draw`` (:mod:`msfnet_caffe.draw`),
+Commands: ``demo`` (the main job, :mod:`msfnet_caffe.demo`), ``reproduce`` (:mod:`msfnet_caffe.reproduce`), ``net``
+(below), ``draw`` (:mod:`msfnet_caffe.draw`),
 ``time`` (:mod:`msfnet_caffe.timing`), ``plot-log`` (:mod:`msfnet_caffe.training_log`), ``train``
 (:mod:`msfnet_caffe.train`), ``test`` (:mod:`msfnet_caffe.evaluate`), ``infer`` (:mod:`msfnet_caffe.predict`) and
 the data tools ``crl-filter``, ``kitti-split`` (:mod:`msfnet_caffe.data.lists`) and ``synthetic``
@@ -40,10 +41,11 @@ shows the net's INFO log (Caffe's setup lines) on stderr.
 ``msfnet-caffe train --solver S.prototxt [--weights W[,W2]] [--snapshot X.solverstate] [--gpu N|all|cpu]`` is
 Caffe's ``caffe train``; its logic is in :mod:`msfnet_caffe.train`.
 
-``msfnet-caffe test`` (``caffe test`` for stereo: a deploy net and / or SGBM / BM on a dataset or pair list, the
-paper's tables, a CSV) is :mod:`msfnet_caffe.evaluate`; ``msfnet-caffe infer`` (disparity files, pictures, the
-KITTI submission) is :mod:`msfnet_caffe.predict`; ``msfnet-caffe deploy`` (a DispNet-fork deploy template run as
-the fork's demo script runs it) is :mod:`msfnet_caffe.deploy`.
+``msfnet-caffe reproduce`` (the paper's Scene Flow rows trained, tested and set beside the paper's table) is
+:mod:`msfnet_caffe.reproduce`. ``msfnet-caffe test`` (``caffe test`` for stereo: a deploy net and / or SGBM / BM
+on a dataset or pair list, the paper's tables, a CSV) is :mod:`msfnet_caffe.evaluate`; ``msfnet-caffe infer``
+(disparity files, pictures, the KITTI submission) is :mod:`msfnet_caffe.predict`; ``msfnet-caffe deploy`` (a
+DispNet-fork deploy template run as the fork's demo script runs it) is :mod:`msfnet_caffe.deploy`.
 """
 from __future__ import annotations
 
@@ -272,6 +274,52 @@ def _cmd_demo(args: argparse.Namespace, out) -> int:
     except DemoStopped as stopped:
         return 128 + stopped.signum
     return 0
+
+
+def _cmd_reproduce(args: argparse.Namespace, out) -> int:
+    from msfnet_caffe.reproduce import ReproduceStopped, reproduce
+
+    try:
+        reproduce(scale=args.scale, out=args.out, rows=args.rows.split(",") if args.rows else None, seeds=args.seeds,
+                  root=args.root, train_list=args.train_list, test_list=args.test_list, iterations=args.iterations,
+                  test_pairs=args.test_pairs, workers=args.workers, gpu=args.gpu)
+    except ReproduceStopped as stopped:
+        return 128 + stopped.signum
+    return 0
+
+
+def _add_reproduce_command(commands) -> None:
+    from msfnet_caffe.reproduce import ROWS, SCALES
+
+    command = commands.add_parser(
+        "reproduce", help="the paper's Scene Flow rows (Tables 2-5): train, test, and the table beside the paper's",
+        description="Train every row (MSFNet, its ablations, DispNetC) with its solver, test its final snapshot on "
+                    "the held-out split, and write DIR/results.csv, table.md and table.png. Interrupt it anywhere "
+                    "and re-run the same command: it goes on from each job's last snapshot.")
+    command.add_argument("--scale", choices=SCALES, required=True,
+                         help="paper: the solvers of prototxt/ on Scene Flow; cpu: one short schedule for every row "
+                              "on the synthetic set")
+    command.add_argument("--out", required=True, metavar="DIR", help="where the jobs and the tables go")
+    command.add_argument("--rows", metavar="ROW[,ROW]", help=f"the rows to run (default all: {', '.join(ROWS)})")
+    command.add_argument("--seeds", default="1", metavar="K|ROW=K[,...]",
+                         help="seeds per row: K for all, ROW=K for one (e.g. 1,msfnet=3); default 1")
+    command.add_argument("--root", metavar="DIR", help="the data: FlyingThings3D (paper; default "
+                                                       "data/FlyingThings3D) or the synthetic set (cpu; default "
+                                                       "data/synthetic, generated as the demo's when absent)")
+    command.add_argument("--train-list", metavar="LIST", help="paper: the training list (default "
+                                                              "data/sceneflow_train.txt, from crl-filter)")
+    command.add_argument("--test-list", metavar="LIST", help="paper: the test list (default "
+                                                             "data/sceneflow_test.txt, from crl-filter)")
+    command.add_argument("--iterations", type=int, metavar="N",
+                         help="train N iterations instead of the schedule's (cpu: its steps and snapshots scaled "
+                              "with it; paper: max_iter alone)")
+    command.add_argument("--test-pairs", type=int, metavar="N", help="test on the first N held-out pairs only")
+    command.add_argument("--workers", type=int, metavar="N", help="data workers per StereoData layer (default: the "
+                                                                   "net files')")
+    command.add_argument("--gpu", metavar="N|all|cpu",
+                         help="device: a CUDA id, all (one process per device, the jobs side by side) or cpu "
+                              "(default: the solvers' solver_mode, the CPU at the cpu scale)")
+    command.set_defaults(run=_cmd_reproduce)
 
 
 def _add_demo_command(commands) -> None:
@@ -624,9 +672,9 @@ def _add_synthetic_command(commands) -> None:
 # Each command adds its subparser and sets ``run`` (a function of the parsed arguments and stdout). The data
 # tools are also ``python -m msfnet_caffe.data COMMAND`` (and ``python -m msfnet_caffe.data.synthetic``).
 _DATA_COMMAND_ADDERS = [_add_crl_filter_command, _add_kitti_split_command, _add_synthetic_command]
-_COMMAND_ADDERS = [_add_demo_command, _add_net_command, _add_draw_command, _add_time_command, _add_plot_log_command,
-                   _add_train_command, _add_test_command, _add_infer_command, _add_deploy_command,
-                   *_DATA_COMMAND_ADDERS]
+_COMMAND_ADDERS = [_add_demo_command, _add_reproduce_command, _add_net_command, _add_draw_command,
+                   _add_time_command, _add_plot_log_command, _add_train_command, _add_test_command,
+                   _add_infer_command, _add_deploy_command, *_DATA_COMMAND_ADDERS]
 
 
 def _build_parser(prog: str = PROG, adders=_COMMAND_ADDERS) -> argparse.ArgumentParser:

@@ -182,9 +182,11 @@ class _Builder:
             for phase, fields, size, phase_batch in (("TRAIN", data.train, data.crop, batch),
                                                      ("TEST", data.test, data.test_crop, 1)):
                 param = {"dataset": fields["dataset"], "root": fields["root"]}
-                param.update({k: v for k, v in fields.items() if k not in ("dataset", "root", "num_workers")})
+                param.update({k: v for k, v in fields.items()
+                              if k not in ("dataset", "root", "num_workers", "seed")})
                 param.update({"batch_size": phase_batch, "crop_height": size[0], "crop_width": size[1],
-                              "shuffle": phase == "TRAIN", "seed": 0, "num_workers": fields["num_workers"]})
+                              "shuffle": phase == "TRAIN", "seed": fields.get("seed", 0),
+                              "num_workers": fields["num_workers"]})
                 self.spec.layer(f"data_{phase.lower()}", "StereoData", tops=names,
                                 include={"phase": EnumValue(phase)}, stereo_data_param=param)
         for name in names[:2]:

@@ -1,0 +1,173 @@
+"""``msfnet-caffe reproduce``: a tiny reproduction (two rows, a few iterations, tiny data, no data workers) runs
+end to end and writes its three files; one interrupted (SIGTERM, then kill -9 of its process group) and re-run
+gives the same figures as one that was not; a re-run with other arguments, a missing Scene Flow root, list or
+row is one line before any training; the paper-scale jobs' files are the solvers of prototxt/ with three fields
+changed; the table's orderings and seed spread."""
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import time
+from pathlib import Path
+
+import pytest
+from subprocess_helpers import Command
+
+from msfnet_caffe.cli import main
+from msfnet_caffe.data.synthetic import generate
+from msfnet_caffe.proto import parse_file
+from msfnet_caffe.reproduce import CLAIMS, ROWS, Settings, _write_job_files, parse_seeds, summarise
+
+REPO = Path(__file__).resolve().parent.parent
+ROWS_RUN = "dispnetc,1stack"  # the two cheapest rows
+TINY = ["--scale", "cpu", "--rows", ROWS_RUN, "--iterations", "4", "--test-pairs", "2", "--workers", "0"]
+FIGURES = ("row", "seed", "iterations", "bad3", "epe", "pairs")  # what does not depend on when and where it ran
+
+
+@pytest.fixture(scope="module")
+def tiny_set(tmp_path_factory):
+    root = tmp_path_factory.mktemp("tiny_synthetic")
+    generate(root, train=4, test=2, height=128, width=256, seed=1, max_disparity=32, workers=1)
+    return root
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tiny_set, tmp_path_factory):
+    # A process of its own, as the interrupted runs (Command: one thread), so that the arithmetic is the same.
+    out = tmp_path_factory.mktemp("reproduce") / "out"
+    with Command(["msfnet_caffe", "reproduce", *TINY, "--root", str(tiny_set), "--out", str(out)],
+                 cwd=out.parent) as run:
+        stderr = run.rest(timeout=600)
+    assert run.process.returncode == 0, stderr
+    return out
+
+
+def figures(out: Path) -> list[tuple]:
+    with open(out / "results.csv", newline="") as table:
+        return [tuple(row[key] for key in FIGURES) for row in csv.DictReader(table)]
+
+
+def test_a_tiny_reproduction_writes_its_table_results_and_figure(uninterrupted):
+    rows = figures(uninterrupted)
+    assert [row[:3] for row in rows] == [("dispnetc", "1", "4"), ("1stack", "1", "4")]
+    assert all(float(row[3]) >= 0 and float(row[4]) > 0 and row[5] == "2" for row in rows)
+    table = (uninterrupted / "table.md").read_text()
+    assert "| DispNetC (quoted) | Table 5 | 9.67 | 1.84 |" in table and "| one stack | Table 4 | 5.38 | 1.63 |" in table
+    assert (uninterrupted / "table.png").read_bytes().startswith(b"\x89PNG")
+    job = uninterrupted / "1stack" / "seed1"
+    solver = parse_file(job / "solver.prototxt")
+    assert (solver["max_iter"], solver["random_seed"], solver["type"]) == (4, 1, "Adam")
+    train = (job / "train.prototxt").read_text()
+    assert "seed: 1" in train and "num_workers: 0" in train and "crop_height: 128" in train
+    assert "Optimization Done." in (job / "train.log").read_text()
+    assert (job / "test.txt").read_text().startswith("Testing msfnet_1stack_deploy on 2 image(s) of synthetic TEST")
+
+
+def test_an_interrupted_reproduction_goes_on_to_the_same_figures(tiny_set, uninterrupted, tmp_path):
+    out = tmp_path / "out"
+    command = ["msfnet_caffe", "reproduce", *TINY, "--root", str(tiny_set), "--out", str(out)]
+    first, second = out / "dispnetc" / "seed1", out / "1stack" / "seed1"
+    # SIGTERM in the first job: it snapshots and stops, exit status 128 + 15.
+    with Command(command, cwd=tmp_path) as run:
+        run.wait_for(r"dispnetc seed 1: training from the start")
+        wait_for_file(first / "snap_iter_1.solverstate", run)
+        run.process.send_signal(signal.SIGTERM)
+        assert run.process.wait(timeout=120) == 128 + signal.SIGTERM, run.rest()
+    assert not (first / "result.json").exists()
+    # kill -9 of the whole process group in the second job: its last snapshot is all that is left of it.
+    with Command(command, cwd=tmp_path, new_session=True) as run:
+        run.wait_for(r"dispnetc seed 1: training from iteration \d+ to 4")
+        wait_for_file(second / "snap_iter_2.solverstate", run)
+        os.killpg(run.process.pid, signal.SIGKILL)
+        run.process.wait(timeout=30)
+    assert (first / "result.json").is_file() and not (second / "result.json").exists()
+    with Command(command, cwd=tmp_path) as run:
+        stderr = run.rest(timeout=300)
+    assert run.process.returncode == 0, stderr
+    assert "dispnetc seed 1: training" not in stderr  # a finished job is not trained again
+    assert "1stack seed 1: training from iteration 2 to 4" in stderr
+    assert figures(out) == figures(uninterrupted)
+
+
+def wait_for_file(path: Path, run: Command, timeout: float = 180) -> None:
+    deadline = time.monotonic() + timeout
+    while not path.is_file():
+        assert run.process.poll() is None and time.monotonic() < deadline, run.rest()
+        time.sleep(0.05)
+
+
+def one_error_line(capsys, argv: list[str]) -> str:
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1 and err.startswith("msfnet-caffe: error: "), err
+    return err.strip()
+
+
+def test_a_re_run_with_other_arguments_is_refused_naming_the_difference(uninterrupted, tiny_set, capsys):
+    argv = ["reproduce", *TINY, "--root", str(tiny_set), "--out", str(uninterrupted)]
+    line = one_error_line(capsys, [*argv[:argv.index("--iterations")], "--iterations", "5",
+                                   *argv[argv.index("--iterations") + 2:]])
+    assert "this folder holds a reproduction asked with other arguments (iterations 4 there, 5 now)" in line
+    line = one_error_line(capsys, [*argv, "--seeds", "2"])
+    assert "seeds {'dispnetc': 1, '1stack': 1} there, {'dispnetc': 2, '1stack': 2} now" in line
+
+
+def test_missing_inputs_are_one_line_before_any_training(tmp_path, capsys):
+    out = tmp_path / "out"
+    line = one_error_line(capsys, ["reproduce", "--scale", "paper", "--out", str(out), "--root",
+                                   str(tmp_path / "FlyingThings3D")])
+    assert "FlyingThings3D: no Scene Flow (FlyingThings3D) folder here" in line
+    (tmp_path / "FlyingThings3D").mkdir()
+    line = one_error_line(capsys, ["reproduce", "--scale", "paper", "--out", str(out), "--root",
+                                   str(tmp_path / "FlyingThings3D"), "--train-list", str(tmp_path / "none.txt")])
+    assert "none.txt" in line and "crl-filter" in line
+    line = one_error_line(capsys, ["reproduce", "--scale", "cpu", "--out", str(out), "--rows", "msfnet,4stacks"])
+    assert "--rows: 4stacks" in line
+    assert not out.exists()  # nothing written before the checks pass
+
+
+def test_paper_scale_jobs_use_the_solvers_of_prototxt_with_three_fields_changed(tmp_path):
+    settings = Settings("paper", tmp_path / "out", list(ROWS), parse_seeds("1,msfnet=2", list(ROWS)),
+                        str(tmp_path / "FT3D"), train_list="lists/train.txt", test_list="lists/test.txt")
+    assert [(job.row.name, job.seed) for job in settings.jobs()][-2:] == [("dispnetc", 1), ("msfnet", 2)]
+    for job in settings.jobs():
+        solver = parse_file(_write_job_files(settings, job))
+        original = parse_file(REPO / "prototxt" / job.row.solver)
+        changed = {"net", "snapshot_prefix", "random_seed"}
+        assert {f.name: f.value for f in solver if f.name not in changed} == \
+            {f.name: f.value for f in original if f.name not in changed}, job.row.solver
+        assert (solver["net"], solver["snapshot_prefix"], solver["random_seed"]) == (
+            str(job.folder / "train.prototxt"), str(job.folder / "snap"), job.seed)
+        train = (job.folder / "train.prototxt").read_text()
+        assert f'root: "{tmp_path / "FT3D"}"' in train and 'list_file: "lists/train.txt"' in train
+        assert 'list_file: "lists/test.txt"' in train and f"seed: {job.seed}" in train
+
+
+def test_seeds_per_row():
+    rows = ["msfnet", "dispnetc"]
+    assert parse_seeds("1", rows) == {"msfnet": 1, "dispnetc": 1}
+    assert parse_seeds("2,msfnet=3", rows) == {"msfnet": 3, "dispnetc": 2}
+    for bad in ("0", "msfnet=x", "nope=2"):
+        with pytest.raises(Exception, match="--seeds"):
+            parse_seeds(bad, rows)
+
+
+def test_the_table_says_which_orderings_hold_and_by_how_many_seed_deviations(tmp_path):
+    settings = Settings("cpu", tmp_path, ["msfnet", "no_guidance", "dispnetc"],
+                        {"msfnet": 3, "no_guidance": 1, "dispnetc": 1}, "data/synthetic")
+
+    def result(row, seed, bad3, epe):
+        return {"row": row, "seed": seed, "iterations": 2500, "training_seconds": 1.0, "bad3": bad3, "epe": epe,
+                "pairs": 40, "machine": "m", "finished": "t"}
+
+    results = [result("msfnet", 1, 9.0, 1.5), result("msfnet", 2, 10.0, 1.6), result("msfnet", 3, 11.0, 1.7),
+               result("no_guidance", 1, 12.0, 1.4), result("dispnetc", 1, 8.0, 1.9)]
+    rows_csv, table = summarise(results, settings)
+    assert rows_csv.count("\n") == 6
+    assert "| MSFNet | Tables 2-5 | 5.05 | 1.58 | 10.00 ± 1.00 | 1.600 ± 0.100 | 3 of 3 | 2500 |" in table
+    assert "> 3 px 1.00 %, EPE 0.100 px" in table
+    claims = {line.split(" | ")[1].split(":")[0]: line for line in table.splitlines() if line.startswith("| Table ")}
+    assert "holds (+2, +2.0 seed sd) | does not hold (-0.2, -2.0 seed sd)" in claims[CLAIMS[0].words]
+    assert "does not hold (-2, -2.0 seed sd) | holds (+0.3, +3.0 seed sd)" in claims["DispNetC above MSFNet"]
+    assert len(claims) == 2  # only the claims whose rows were run
