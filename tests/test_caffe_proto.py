@@ -214,8 +214,6 @@ layer { name: "l" type: "L1Loss" bottom: "a" bottom: "b" top: "loss" l1_loss_par
 
 
 @pytest.mark.parametrize("layer, written, reason", [
-    ('type: "Resample" bottom: "data" top: "out" resample_param { width: 4 height: 4 factor: 0.5 }', "factor",
-     "(Resample): resample_param.factor 0.5 is not implemented here (only the default 1 is)"),
     ('type: "L1Loss" bottom: "data" top: "out" l1_loss_param { l2_per_location: true l2_prescale_by_channels: true }',
      "l2_prescale_by_channels", "(L1Loss): l1_loss_param.l2_prescale_by_channels: true is not implemented here"),
 ])
@@ -225,7 +223,7 @@ def test_the_forks_fields_that_are_not_implemented_are_refused_where_written(lay
     with pytest.raises(LayerError) as info:
         Net(text + line, "TEST")
     assert str(info.value) == f"<string>:2:{line.index(written) + 1}: layer 'x' {reason}"
-    default = line.replace("factor: 0.5", "factor: 1").replace("by_channels: true", "by_channels: false")
+    default = line.replace("by_channels: true", "by_channels: false")
     assert Net(text + default, "TEST").layer_names == ["data", "x"]
 
 

@@ -431,3 +431,16 @@ def test_params_record_is_the_schema_arguments():
     f = torch.randn(1, 2, 5, 16, dtype=torch.float64)
     torch.testing.assert_close(ops.correlation1d_with(f, f, p), ops.correlation1d_reference(f, f, p))
     assert Correlation1dGeometry.of(f, f, p).params is p
+
+
+def test_single_direction_minus_one_counts_zero_where_the_fork_reads_the_row_before():
+    # A documented difference: at the outermost displacement -(R + 1) s2 the window leaves the padded row when
+    # pad < (R + 1) s2 - D. The fork's flat index then reads the previous row's last padded column (before the
+    # buffer for row 0 of item 0: undefined); the operator counts 0. k 1, D 1, W 4, MULTIPLY, pad 0.
+    g = torch.Generator().manual_seed(4)
+    f1, f2 = torch.randn(1, 1, 2, 4, generator=g), torch.randn(1, 1, 2, 4, generator=g)
+    out = ops.correlation1d(f1, f2, max_displacement=1, single_direction=-1)
+    assert out.shape == (1, 2, 2, 2)  # channels: displacements -2 and -1
+    assert out[0, 0, 1, 0].item() == 0.0  # the fork: f1[1, 1] * f2[0, 3]
+    assert out[0, 0, 1, 1].item() == pytest.approx((f1[0, 0, 1, 2] * f2[0, 0, 1, 0]).item())  # inside: as the fork
+    assert out[0, 1, 1, 0].item() == pytest.approx((f1[0, 0, 1, 1] * f2[0, 0, 1, 0]).item())

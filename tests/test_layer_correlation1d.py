@@ -1,6 +1,8 @@
 """Correlation1D layer: the operator's values and gradients, the shape rule, located errors."""
 from __future__ import annotations
 
+import logging
+
 import pytest
 import torch
 from layer_helpers import LAYER_AT, build, layer_text, make, where
@@ -116,3 +118,18 @@ def test_unknown_field():
     text = corr_text("  correlation_param { kernel_size: 1 max_displacment: 4 }\n")
     with pytest.raises(SchemaError, match="CorrelationParameter has no field 'max_displacment'"):
         build(text)
+
+
+def test_do_abs_is_ignored_as_the_fork_s_kernels_ignore_it_with_one_warning(caplog):
+    # The fork's correlation1d_layer.cpp reads do_abs; its kernels never apply it. f2 = -f1, D = 0: the fork
+    # gives -mean_ch f1^2 per column, [-8.5, -14.5, -22.5], not its absolute value.
+    f1 = torch.tensor([[[[1.0, 2.0, 3.0]], [[4.0, 5.0, 6.0]]]])
+    body = "  correlation_param { kernel_size: 1 max_displacement: 0 do_abs: true }\n"
+    with caplog.at_level(logging.WARNING, logger="msfnet_caffe"):
+        layer, tops = make(corr_text(body), f1.shape, f1.shape)
+    (out,) = layer(f1, -f1)
+    assert tops == [(1, 1, 1, 3)]
+    assert out.flatten().tolist() == [-8.5, -14.5, -22.5]
+    assert [record.getMessage() for record in caplog.records] == [
+        f"{where(corr_text(body), 'do_abs')}: layer 'l' (Correlation1D): correlation_param.do_abs is true, which the "
+        f"fork reads but none of its kernels applies: it has no effect, here as there"]

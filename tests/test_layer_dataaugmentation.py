@@ -3,6 +3,8 @@ prototxt, the recomputed running mean and its blobs, the fork's custom copy of t
 .caffemodel (round trip, other sizes, wrong shapes), and the refused training path."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -25,23 +27,29 @@ def aug(body, shape, phase=None):
     return layer, layer.setup([shape])
 
 
+def reference_pixel(x, out_h, out_w, yy, xx):
+    """The fork's SpatialAugmentation for the identity transform at top pixel (yy, xx), in float32, every
+    channel; its reads at exact (integer) indices."""
+    _, _, h, w = x.shape
+    f = np.float32
+    xpos = f(xx) + (f(-0.5) * f(out_w) + f(0.5) * f(w))
+    ypos = f(yy) + (f(-0.5) * f(out_h) + f(0.5) * f(h))
+    xpos = min(max(xpos, f(0)), f(w) - f(1.05))
+    ypos = min(max(ypos, f(0)), f(h) - f(1.05))
+    tlx, tly = int(np.floor(xpos)), int(np.floor(ypos))
+    xd, yd = f(xpos - f(tlx)), f(ypos - f(tly))
+    tl, tr = x[:, :, tly, tlx], x[:, :, tly, tlx + 1]
+    bl, br = x[:, :, tly + 1, tlx], x[:, :, tly + 1, tlx + 1]
+    return ((f(1) - xd) * (f(1) - yd) * tl + xd * yd * br) + (f(1) - xd) * yd * bl + xd * (f(1) - yd) * tr
+
+
 def reference_crop(x, out_h, out_w):
     """The fork's SpatialAugmentation for the identity transform, element by element in float32."""
-    n, c, h, w = x.shape
-    f = np.float32
-    top = np.zeros((n, c, out_h, out_w), f)
+    n, c = x.shape[:2]
+    top = np.zeros((n, c, out_h, out_w), np.float32)
     for yy in range(out_h):
         for xx in range(out_w):
-            xpos = f(xx) + (f(-0.5) * f(out_w) + f(0.5) * f(w))
-            ypos = f(yy) + (f(-0.5) * f(out_h) + f(0.5) * f(h))
-            xpos = min(max(xpos, f(0)), f(w) - f(1.05))
-            ypos = min(max(ypos, f(0)), f(h) - f(1.05))
-            tlx, tly = int(np.floor(xpos)), int(np.floor(ypos))
-            xd, yd = f(xpos - f(tlx)), f(ypos - f(tly))
-            tl, tr = x[:, :, tly, tlx], x[:, :, tly, tlx + 1]
-            bl, br = x[:, :, tly + 1, tlx], x[:, :, tly + 1, tlx + 1]
-            top[:, :, yy, xx] = ((f(1) - xd) * (f(1) - yd) * tl + xd * yd * br) + (f(1) - xd) * yd * bl \
-                + xd * (f(1) - yd) * tr
+            top[:, :, yy, xx] = reference_pixel(x, out_h, out_w, yy, xx)
     return top
 
 
@@ -62,6 +70,19 @@ def test_crop_as_the_fork_samples(crop):
     assert tops == [(2, 3, *crop)]
     (y,) = layer(x)
     np.testing.assert_allclose(y.numpy(), reference_crop(x.numpy(), *crop), rtol=0, atol=1e-6)
+
+
+def test_a_blob_of_more_than_2_24_elements_is_read_at_exact_indices():
+    # The fork computes the source index in float32, so beyond 2^24 elements odd indices round to a neighbour
+    # (1,048,063 of 18.9 M outputs at 1 x 3 x 1536 x 4096); the layer reads at the exact index, a documented
+    # difference.
+    shape, crop = (1, 2, 2049, 4096), (2048, 4095)
+    assert math.prod(shape) > 2 ** 24
+    x = torch.rand(shape, generator=torch.Generator().manual_seed(1))
+    (y,) = aug(f"    crop_width: {crop[1]}\n    crop_height: {crop[0]}\n", shape)[0](x)
+    for yy, xx in [(2047, 4094), (2047, 4093), (2046, 1), (1000, 3001)]:  # in channel 1: flat indices > 2^24
+        expected = reference_pixel(x.numpy(), *crop, yy, xx)
+        np.testing.assert_allclose(y[:, :, yy, xx].numpy(), expected, rtol=0, atol=1e-6)
 
 
 def test_full_size_crop_blends_the_last_column_and_row():

@@ -2,6 +2,7 @@
 unequal factors, antialias on and off), shapes, refused AREA and backward, parameter errors."""
 from __future__ import annotations
 
+import logging
 import math
 
 import numpy as np
@@ -224,3 +225,18 @@ def test_top_size_required_and_4d():
     layer = build(layer_text("Resample", bottoms=("a", "b", "c")))
     with pytest.raises(LayerError, match="at most 2 bottom"):
         layer.setup([(1, 1, 4, 4)] * 3)
+
+
+def test_factor_is_ignored_as_the_fork_ignores_it_with_one_warning(caplog):
+    # The fork's caffe.proto declares resample_param.factor; neither resample_layer.cpp nor .cu reads it.
+    x = image((1, 2, 9, 13))
+    plain, _ = make(resample_text(5, 7), x.shape)
+    with caplog.at_level(logging.WARNING, logger="msfnet_caffe"):
+        text = resample_text(5, 7, extra=" factor: 0.5")
+        with_factor, tops = make(text, x.shape)
+    assert tops == [(1, 2, 5, 7)]
+    assert torch.equal(with_factor(x)[0], plain(x)[0])
+    assert [record.getMessage() for record in caplog.records] == [
+        f"{where(text, 'factor')}: layer 'l' (Resample): resample_param.factor 0.5 is declared by the fork's "
+        f"caffe.proto but read by none of its code: it is ignored, here as there (the size is width / height, or "
+        f"the second bottom's)"]

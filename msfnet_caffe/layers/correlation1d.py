@@ -15,10 +15,15 @@ CorrelationParameter as the fork's caffe.proto declares it::
 leaves them out ("Filter kernel_size is not set", "Max displacement is required."); here the schema's zero value
 stands for "unset" and the layer raises a located LayerError at setup, as the fork does.
 
+``do_abs`` is read by the fork's ``correlation1d_layer.cpp`` but used by none of its kernels (``.cu``): a layer
+with ``do_abs: true`` computes the plain correlation there. So it does here, with one warning when the layer is
+set up (the operator's own ``do_abs`` argument, |out|, is not what the layer passes).
+
 Only the 1-D correlation (type ``Correlation1D``) is implemented; FlowNet's 2-D ``Correlation`` is not registered.
 """
 from __future__ import annotations
 
+import logging
 from collections.abc import Sequence
 
 import torch
@@ -36,6 +41,8 @@ from .base import Layer, Shape, count, shape_str
 from .registry import register_layer
 
 __all__ = ["CORRELATION_PARAMETER", "Correlation1DLayer"]
+
+log = logging.getLogger("msfnet_caffe.layers.correlation1d")
 
 
 @register_layer
@@ -76,6 +83,10 @@ class Correlation1DLayer(Layer):
             raise self.error("correlation_param.kernel_size is not set (the fork requires it)")
         if not p.is_set("max_displacement"):
             raise self.error("correlation_param.max_displacement is not set (the fork requires it)")
+        if p.do_abs:
+            log.warning("%s: layer '%s' (Correlation1D): correlation_param.do_abs is true, which the fork reads but "
+                        "none of its kernels applies: it has no effect, here as there", self.param_location("do_abs"),
+                        self.spec.name)
 
     def _op_params(self) -> Correlation1DParams:
         """The operator's parameter record; a value it refuses is a LayerError at that field."""
@@ -84,7 +95,7 @@ class Correlation1DLayer(Layer):
             return Correlation1DParams(
                 kernel_size=int(p.kernel_size), max_displacement=int(p.max_displacement), pad=int(p.pad),
                 stride_1=int(p.stride_1), stride_2=int(p.stride_2), single_direction=int(p.single_direction),
-                correlation_type=CorrelationType(int(p.correlation_type)), do_abs=bool(p.do_abs))
+                correlation_type=CorrelationType(int(p.correlation_type)), do_abs=False)  # the fork's kernels
         except Correlation1DParamError as error:
             raise self.error(str(error), self.param_location(error.field)) from None
 

@@ -3,8 +3,9 @@ every (N, C) plane of a blob to a new height and width by nearest-neighbour, lin
 antialiased) or cubic interpolation.
 
 It reads ``resample_param`` (ResampleParameter: ``antialias`` default true, ``width``, ``height``, ``type``
-NEAREST / LINEAR (default) / CUBIC / AREA; ``factor`` of the fork's later caffe.proto only as its default 1),
-declared with the rest of caffe.proto in :mod:`msfnet_caffe.proto.caffe_layers`.
+NEAREST / LINEAR (default) / CUBIC / AREA; ``factor``, which the fork's later caffe.proto declares but neither
+``resample_layer.cpp`` nor ``resample_layer.cu`` reads, is accepted and ignored as there, with one warning when
+the layer is set up), declared with the rest of caffe.proto in :mod:`msfnet_caffe.proto.caffe_layers`.
 
 The fork computes this layer only on the GPU (its ``Forward_cpu`` stops with "CPU Forward not yet implemented"),
 so the semantics here are those of the CUDA kernels, on any device. It has no backward: a gradient asked of it
@@ -13,6 +14,7 @@ is refused (see :class:`ResampleLayer`).
 from __future__ import annotations
 
 import functools
+import logging
 import math
 
 import numpy as np
@@ -22,6 +24,8 @@ from msfnet_caffe.proto.caffe_layers import RESAMPLE_PARAMETER, ResampleType
 
 from .base import Layer, Shape, count, shape_str
 from .registry import register_layer
+
+log = logging.getLogger("msfnet_caffe.layers.resample")
 
 __all__ = ["RESAMPLE_PARAMETER", "ResampleLayer", "ResampleType", "resample", "resample_positions",
            "resample_weights"]
@@ -178,10 +182,10 @@ class ResampleLayer(Layer):
         if kind not in (ResampleType.NEAREST, ResampleType.LINEAR, ResampleType.CUBIC):
             raise self.error(f"only CUBIC, LINEAR and NEAREST interpolation are supported (as in the fork), got "
                              f"{kind.name}", self.param_location("type"))
-        # factor is declared by the fork's later caffe.proto only, and no readable fork source says what it does.
         if self.params.factor != 1.0:
-            raise self.error(f"resample_param.factor {self.params.factor:g} is not implemented here (only the "
-                             f"default 1 is)", self.param_location("factor"))
+            log.warning("%s: layer '%s' (Resample): resample_param.factor %g is declared by the fork's caffe.proto "
+                        "but read by none of its code: it is ignored, here as there (the size is width / height, "
+                        "or the second bottom's)", self.param_location("factor"), self.spec.name, self.params.factor)
 
     def top_shapes(self, bottom_shapes: list[Shape]) -> list[Shape]:
         names = self.spec.bottoms

@@ -42,7 +42,8 @@ def correlation1d(
 
     MULTIPLY: out[c, y, x] = sum over the k x k patch at (y s1, x s1 + D) of
     the zero-padded f1 and channels of f1 * f2(x + (c + shift) s2), divided
-    by k^2 C; SUBTRACT sums |f1 - f2| instead; ``do_abs`` takes |out|. With
+    by k^2 C; SUBTRACT sums |f1 - f2| instead; ``do_abs`` takes |out| (an option of this operator: the fork's
+    Correlation1D layer reads do_abs but its kernels never apply it, so the layer does not pass it). With
     pad = D and k = s1 = s2 = 1: out[c, y, x] = mean_ch f1[ch, y, x] f2[ch, y, x + c - D].
     Differentiable in f1 and f2. The parameters are checked as :class:`Correlation1DParams` checks them.
     """
