@@ -29,6 +29,7 @@ from . import (  # noqa: F401  (each module registers its layer type)
     pooling,
     power,
     relu,
+    remap,
     resample,
     reshape,
     scale,
