@@ -8,7 +8,8 @@ the output. Padding keeps every pixel's disparity in the original pixel units, w
 deploy scales the images to a fixed size and the disparity by the width ratio) would change by interpolation.
 
 The net's two 3-channel fed blobs are the left and the right image, in the order the prototxt declares them;
-its output is the blob ``disp`` (or its only output). Images are (H, W, 3) float32 BGR 0 … 255 as
+its output is the blob ``disp`` (or its only output). CRL's deploy files feed two more blobs and are run the way
+CRL's own test script runs them instead (:func:`predictor_for`, :mod:`msfnet_caffe.crl`). Images are (H, W, 3) float32 BGR 0 … 255 as
 :func:`msfnet_caffe.data.formats.read_image` gives them (the deploy nets scale them themselves).
 """
 from __future__ import annotations
@@ -27,7 +28,7 @@ from msfnet_caffe.net_io import copy_from
 from msfnet_caffe.proto import Message, parse_file
 from msfnet_caffe.proto.caffe import Phase
 
-__all__ = ["DisparityPredictor", "padded_size", "with_input_shapes"]
+__all__ = ["DisparityPredictor", "padded_size", "predictor_for", "with_input_shapes"]
 
 MULTIPLE = 64
 
@@ -52,6 +53,17 @@ def with_input_shapes(message: Message, shapes: dict[str, tuple[int, ...]]) -> M
     if missing:
         raise NetError(None, f"{message.filename}: no Input layer has the top(s) {', '.join(missing)}")
     return message
+
+
+def predictor_for(model: str | os.PathLike, weights: str | os.PathLike | None, *, device: str | torch.device = "cpu",
+                  allow_random_weights: bool = False):
+    """The predictor of a deploy file: CRL's test script (:class:`msfnet_caffe.crl.CRLScript`) for a file that
+    feeds the blobs that script sets (``img0``, ``img1``, ``zero``, ``coord_canon``), else a
+    :class:`DisparityPredictor`. Both have ``predict(left, right)``."""
+    from msfnet_caffe.crl import CRLScript, is_crl_deploy
+
+    kind = CRLScript if is_crl_deploy(parse_file(require_file(model, "model"))) else DisparityPredictor
+    return kind(model, weights, device=device, allow_random_weights=allow_random_weights)
 
 
 class DisparityPredictor:

@@ -219,19 +219,20 @@ class DisparityMethod:
 
 
 class NetMethod(DisparityMethod):
-    """A deploy net with weights (:class:`~msfnet_caffe.inference.DisparityPredictor`); labelled by the
+    """A deploy net with weights (:func:`~msfnet_caffe.inference.predictor_for`: CRL's deploy files as CRL's test
+    script runs them, any other as :class:`~msfnet_caffe.inference.DisparityPredictor`); labelled by the
     prototxt's file stem."""
 
     name = "net"
 
     def __init__(self, model: str | os.PathLike, weights: str | os.PathLike | None, *,
                  device: str | torch.device = "cpu"):
-        from msfnet_caffe.inference import DisparityPredictor
+        from msfnet_caffe.inference import predictor_for
 
         if weights is None:
             raise UsageError(f"{model}: --weights is required with a model (a .caffemodel, e.g. a msfnet-caffe "
                              f"train snapshot)")
-        self.predictor = DisparityPredictor(model, weights, device=device)
+        self.predictor = predictor_for(model, weights, device=device)
         self.label = Path(model).stem
 
     def predict(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
