@@ -537,7 +537,8 @@ def _cmd_deploy(args: argparse.Namespace, out) -> None:
         if args.left is not None or args.size is None:
             raise UsageError("--input-net OUT.prototxt takes --size WIDTHxHEIGHT and no images")
         width, height = args.size
-        write_atomically(args.input_net, input_fed_net(args.template, width, height).encode())
+        write_atomically(args.input_net, input_fed_net(args.template, width, height, args.script,
+                                                       dict(args.set)).encode())
         print(args.input_net, file=out)
         return
     if args.left is None or args.right is None or args.out is None:
@@ -548,7 +549,8 @@ def _cmd_deploy(args: argparse.Namespace, out) -> None:
     if args.weights is not None and args.no_weights:
         raise UsageError("--weights and --no-weights exclude each other")
     device = select_device(args.gpu, task="deploy")
-    result = run_deploy(args.template, args.weights, args.left, args.right, args.out, device=device)
+    result = run_deploy(args.template, args.weights, args.left, args.right, args.out, device=device,
+                        script=args.script, values=dict(args.set))
     values = ", ".join(f"{name} = {value}" for name, value in result.values.items())
     print(f"{len(result.pairs)} pair(s), {values}", file=out)
     for path in result.written:
@@ -566,7 +568,16 @@ def _size(text: str) -> tuple[int, int]:
     return width, height
 
 
+def _assignment(text: str) -> tuple[str, str]:
+    name, equals, value = text.partition("=")
+    if not equals or not name:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}")
+    return name, value
+
+
 def _add_deploy_command(commands) -> None:
+    from msfnet_caffe.deploy import SCRIPTS
+
     deploy = commands.add_parser("deploy", help="run a DispNet-fork deploy.tpl.prototxt on a pair or two lists, as "
                                                 "the fork's demo.py",
                                  description="Fill the template's $TARGET_WIDTH, $TARGET_HEIGHT, $ADAPTED_WIDTH, "
@@ -588,6 +599,13 @@ def _add_deploy_command(commands) -> None:
                              "layers, with the output pfm_disp (what its PFMWriter writes), for msfnet-caffe test / "
                              "infer")
     deploy.add_argument("--size", type=_size, metavar="WIDTHxHEIGHT", help="the image size for --input-net")
+    deploy.add_argument("--script", choices=list(SCRIPTS), default="dispnet",
+                        help="whose script's variables to fill: dispnet (the DispNet fork's demo.py, the default) or "
+                             "iresnet-rob (iResNet's test_rob.py: its enlarged, capped size; $TARGET_FOLDER, "
+                             "$METHOD_NAME)")
+    deploy.add_argument("--set", type=_assignment, action="append", default=[], metavar="NAME=VALUE",
+                        help="set a template variable (e.g. IMG_NUM=000000), for one no script fills or to override "
+                             "one; repeatable")
     deploy.add_argument("--gpu", metavar="N|cpu", help="run the net on CUDA device N (default: the CPU)")
     deploy.add_argument("-v", "--verbose", action="store_true", help="show the INFO log (Caffe's lines) on stderr")
     deploy.set_defaults(run=_cmd_deploy)

@@ -9,11 +9,20 @@ that depend on the images, and a ``PFMWriter`` that writes the result. Its demo 
 
 - the images: one left and one right image, or two list files (names ending in ``.txt``, one image per line,
   empty lines skipped) of equal length; every image must exist and all must have the first one's size;
-- the variables (:func:`template_values`), for width W and height H of the images, sizes rounded up to
-  multiples of 64: ``$TARGET_WIDTH`` W, ``$TARGET_HEIGHT`` H, ``$ADAPTED_WIDTH`` ⌈W / 64⌉ · 64,
-  ``$ADAPTED_HEIGHT`` ⌈H / 64⌉ · 64, ``$SCALE_WIDTH`` W / ADAPTED_WIDTH with 8 decimals; and
-  ``$SCALE_HEIGHT`` H / ADAPTED_HEIGHT (FlowNet 2's script; DispNetCorr1D's template does not use it). Each is
-  replaced as text wherever it occurs (the script's ``str.replace``); a ``$NAME`` left over is one error at
+- the variables (:func:`template_values`), for width W and height H of the images, as one of two scripts
+  (:data:`SCRIPTS`) fills them. ``dispnet``, the DispNet fork's demo (the default): sizes rounded up to
+  multiples of 64, ``$TARGET_WIDTH`` W, ``$TARGET_HEIGHT`` H, ``$ADAPTED_WIDTH`` ⌈W / 64⌉ · 64,
+  ``$ADAPTED_HEIGHT`` ⌈H / 64⌉ · 64, ``$SCALE_WIDTH`` W / ADAPTED_WIDTH with 8 decimals; and ``$SCALE_HEIGHT``
+  H / ADAPTED_HEIGHT (FlowNet 2's script; DispNetCorr1D's template does not use it). ``iresnet-rob``, iResNet's
+  ``models/test_rob.py`` (for ``deploy_iResNet_ROB.tpl.prototxt``): the adapted size enlarged first,
+  ⌈1.4 W / 64⌉ · 64 by ⌈1.5 H / 64⌉ · 64, and where that exceeds 1034496 pixels scaled by
+  s = √(1034496 / size): the width to ⌊s · AW / 64⌋ · 64 and the height to ⌈s · AH / 64⌉ · 64, or ⌊…⌋ where the
+  ceiling would still exceed it; ``$SCALE_WIDTH`` W / ADAPTED_WIDTH; ``$TARGET_FOLDER`` ``.`` (the output
+  folder) and ``$METHOD_NAME`` ``disp0iResNet_ROB`` (the script's Middlebury name; ``$METHOD_NAME_MIRROR`` with
+  ``_s``); and iResNet's Caffe's PFMWriter, which names a batch of one ``folder/prefix suffix.pfm`` without the
+  pass number, so one pair per run (as the script runs its images one by one). ``values`` sets any variable as given (``--set NAME=VALUE``), for those no script fills (iResNet's
+  ``deploy_iresnet.tpl.prototxt`` has a ``$IMG_NUM`` that no released script sets) or to override one. Each is
+  replaced as text wherever it occurs (the scripts' ``str.replace``); a ``$NAME`` left over is one error at
   its ``file:line:column``;
 - the lists are written to ``tmp/img1.txt`` / ``tmp/img2.txt`` in a temporary folder (absolute image paths,
   one per line, as the script writes them) and the filled template next to them as ``tmp/deploy.prototxt``;
@@ -46,8 +55,8 @@ from msfnet_caffe.errors import LocatedError, MissingFileError, UsageError, requ
 from msfnet_caffe.layers.registry import registered_class
 from msfnet_caffe.proto import Location, Message, parse
 
-__all__ = ["DIVISOR", "DeployResult", "LIST_FILES", "dispnetc_template", "fill_template", "image_size", "input_fed_net",
-           "run_deploy", "template_values"]
+__all__ = ["DIVISOR", "DeployResult", "LIST_FILES", "SCRIPTS", "dispnetc_template", "fill_template", "image_size",
+           "input_fed_net", "iresnet_rob_values", "run_deploy", "template_values"]
 
 DIVISOR = 64
 # The list files the fork's templates read: left images, right images.
@@ -55,8 +64,8 @@ LIST_FILES = ("tmp/img1.txt", "tmp/img2.txt")
 _VARIABLE = re.compile(r"\$[A-Za-z_][A-Za-z0-9_]*")
 
 
-def template_values(width: int, height: int) -> dict[str, str]:
-    """The demo script's replacements for images of ``width`` × ``height``, as the text it writes."""
+def dispnet_values(width: int, height: int) -> dict[str, str]:
+    """The DispNet fork's demo script's replacements for images of ``width`` × ``height``, as the text it writes."""
     adapted_width = math.ceil(width / DIVISOR) * DIVISOR
     adapted_height = math.ceil(height / DIVISOR) * DIVISOR
     return {
@@ -67,6 +76,57 @@ def template_values(width: int, height: int) -> dict[str, str]:
         "$SCALE_WIDTH": "%.8f" % (width / adapted_width),
         "$SCALE_HEIGHT": "%.8f" % (height / adapted_height),
     }
+
+
+# iResNet's test_rob.py: the enlarged size and its limit.
+IRESNET_W_FACTOR, IRESNET_H_FACTOR, IRESNET_MAX_SIZE = 1.4, 1.5, 1034496.0
+IRESNET_METHOD = "iResNet_ROB"
+
+
+def iresnet_rob_values(width: int, height: int) -> dict[str, str]:
+    """iResNet's ``test_rob.py`` replacements for images of ``width`` × ``height`` (see the module docstring), in
+    its arithmetic (Python 2 floats from ``ceil`` / ``floor``; ``'%d'`` of them)."""
+    adapted_width = math.ceil(IRESNET_W_FACTOR * width / DIVISOR) * DIVISOR
+    adapted_height = math.ceil(IRESNET_H_FACTOR * height / DIVISOR) * DIVISOR
+    adapted_size = adapted_width * adapted_height
+    if adapted_size > IRESNET_MAX_SIZE:
+        scaling = (IRESNET_MAX_SIZE / adapted_size) ** 0.5
+        adapted_width = math.floor(scaling * adapted_width / DIVISOR) * DIVISOR
+        height_up = math.ceil(scaling * adapted_height / DIVISOR) * DIVISOR
+        if adapted_width * height_up > IRESNET_MAX_SIZE:
+            adapted_height = math.floor(scaling * adapted_height / DIVISOR) * DIVISOR
+        else:
+            adapted_height = height_up
+    name = "disp0" + IRESNET_METHOD
+    return {
+        "$ADAPTED_WIDTH": "%d" % adapted_width,
+        "$ADAPTED_HEIGHT": "%d" % adapted_height,
+        "$TARGET_WIDTH": "%d" % width,
+        "$TARGET_HEIGHT": "%d" % height,
+        "$SCALE_WIDTH": "%.8f" % (width / adapted_width),
+        "$TARGET_FOLDER": ".",
+        "$METHOD_NAME": name,
+        "$METHOD_NAME_MIRROR": name + "_s",
+    }
+
+
+# --script name -> the replacements of the script that fills a template of that family.
+SCRIPTS = {"dispnet": dispnet_values, "iresnet-rob": iresnet_rob_values}
+
+
+def template_values(width: int, height: int, script: str = "dispnet",
+                    values: dict[str, str] | None = None) -> dict[str, str]:
+    """The replacements of ``script`` (:data:`SCRIPTS`) for images of ``width`` × ``height``, with ``values``
+    ({NAME: text}, NAME with or without its ``$``) set on top."""
+    if script not in SCRIPTS:
+        raise UsageError(f"--script: unknown script {script!r} (known: {', '.join(SCRIPTS)})")
+    filled = SCRIPTS[script](width, height)
+    for name, text in (values or {}).items():
+        key = name if name.startswith("$") else "$" + name
+        if not _VARIABLE.fullmatch(key):
+            raise UsageError(f"--set: {name!r} is not a variable name (letters, digits and _)")
+        filled[key] = text
+    return filled
 
 
 def fill_template(text: str, values: dict[str, str], filename: str = "<template>") -> str:
@@ -82,7 +142,8 @@ def fill_template(text: str, values: dict[str, str], filename: str = "<template>
             known = ", ".join(sorted(values))
             raise LocatedError(Location(filename, number, match.start() + 1),
                                f"template variable {match.group()} is not one the deploy command fills "
-                               f"(it fills {known})")
+                               f"(it fills {known}): give it with --set {match.group()[1:]}=VALUE, or --script "
+                               f"for another script's variables")
     return text
 
 
@@ -148,8 +209,10 @@ def _rebase(message: Message, read_base: str, written_base: str) -> None:
                             item.value = os.path.normpath(os.path.join(base, item.value))
 
 
-def input_fed_net(template: str | os.PathLike, width: int, height: int) -> str:
-    """The template filled for ``width`` × ``height`` as a deploy net that ``msfnet-caffe test`` / ``infer``
+def input_fed_net(template: str | os.PathLike, width: int, height: int, script: str = "dispnet",
+                  values: dict[str, str] | None = None) -> str:
+    """The template filled for ``width`` × ``height`` (as ``script`` fills it, ``values`` on top: see
+    :func:`template_values`) as a deploy net that ``msfnet-caffe test`` / ``infer``
     feed: each ImageData layer becomes an Input layer of its first top (1 × C × height × width, C = 3, or 1
     with ``is_color: false``), in the same order (left first); the Silence layers that only swallowed the
     labels and the writer layers (PFMWriter, FloatWriter) are dropped, and a Power layer ``pfm_disp`` (scale -1)
@@ -158,7 +221,8 @@ def input_fed_net(template: str | os.PathLike, width: int, height: int) -> str:
 
     template = require_file(template, "template")
     with open(template, encoding="utf-8") as handle:
-        message = parse(fill_template(handle.read(), template_values(width, height), template), template)
+        message = parse(fill_template(handle.read(), template_values(width, height, script, values), template),
+                        template)
     labels, kept, written = set(), [], []
     for layer, cls in _layers_with_classes(message):
         replacement = cls.as_input_layer(layer, height, width) if cls is not None else None
@@ -198,11 +262,12 @@ class DeployResult:
 
 def run_deploy(template: str | os.PathLike, weights: str | os.PathLike | None, left: str, right: str,
                out_dir: str | os.PathLike, *, device: str | torch.device = "cpu", keep_filled: bool = True,
-               on_pass=None) -> DeployResult:
+               on_pass=None, script: str = "dispnet", values: dict[str, str] | None = None) -> DeployResult:
     """Runs ``template`` on the pair (or lists) ``left`` / ``right`` as the fork's demo script does (module
-    docstring); the PFMWriter's relative folder is under ``out_dir``, where the filled template is also kept as
-    ``deploy.prototxt`` with ``keep_filled``. ``weights`` None runs the net as initialised (for timing).
-    ``on_pass(i, n)`` is called after each forward pass."""
+    docstring), its variables filled as ``script`` fills them, with ``values`` on top; the PFMWriter's relative
+    folder is under ``out_dir``, where the filled template is also kept as ``deploy.prototxt`` with
+    ``keep_filled``. ``weights`` None runs the net as initialised (for timing). ``on_pass(i, n)`` is called
+    after each forward pass."""
     import time
 
     from msfnet_caffe.net import Net
@@ -213,7 +278,11 @@ def run_deploy(template: str | os.PathLike, weights: str | os.PathLike | None, l
         weights = require_file(weights, "weights")
     left, right = os.path.abspath(left), os.path.abspath(right)
     pairs, (width, height) = _pairs(left, right)
-    values = template_values(width, height)
+    if script == "iresnet-rob" and len(pairs) > 1:
+        raise UsageError(f"--script iresnet-rob runs one pair ({len(pairs)} given): iResNet's PFMWriter names its "
+                         f"file without the pass number, so every pair would overwrite the last (its test_rob.py "
+                         f"runs each image pair on its own)")
+    values = template_values(width, height, script, values)
     with open(template, encoding="utf-8") as handle:
         filled = fill_template(handle.read(), values, template)
     out_dir = os.path.abspath(os.fspath(out_dir))
@@ -233,6 +302,10 @@ def run_deploy(template: str | os.PathLike, weights: str | os.PathLike | None, l
         net.to(device)
         net.eval()
         writers = [layer for layer in net.layers if layer.written_paths]
+        if script == "iresnet-rob":
+            for writer in writers:
+                if writer.type_name == "PFMWriter":  # iResNet's Caffe changed this writer's names, not FloatWriter's
+                    writer.number_single_items = False
         start = time.perf_counter()
         with torch.no_grad():
             for i in range(len(pairs)):

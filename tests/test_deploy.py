@@ -321,3 +321,116 @@ def test_released_layout_runs_through_deploy(tmp_path, pair, released_weights):
     header = f"float\n3\n{WIDTH}\n{HEIGHT}\n1\n".encode()
     assert float3.startswith(header)
     assert np.array_equal(np.frombuffer(float3[len(header):], "<f4").reshape(HEIGHT, WIDTH), -disparity)
+
+
+# --- iResNet's templates, as its test_rob.py fills them (and deploy_iresnet.tpl.prototxt's $IMG_NUM, which no
+# released script fills)
+
+def iresnet_layout_template(writer: str) -> str:
+    """A template wired as iResNet's deploy templates are (ImageData lists, one-bottom Eltwise scaling,
+    DataAugmentation to the target size, Resample to the adapted size, the disparity resampled back and scaled by
+    $SCALE_WIDTH, a PFMWriter), with a small net in between; ``writer`` is the PFMWriter's writer_param."""
+    out = []
+    for i in range(2):
+        out.append(f'layer {{ name: "Image{i + 1}" type: "ImageData" top: "img{i}" top: "label{i}" '
+                   f'image_data_param {{ source: "tmp/img{i + 1}.txt" batch_size: 1 }} }}\n'
+                   f'layer {{ type: "Silence" bottom: "label{i}" }}\n'
+                   f'layer {{ name: "Eltwise{i + 1}" type: "Eltwise" bottom: "img{i}" top: "img{i}s" '
+                   f'eltwise_param {{ operation: SUM coeff: 0.00392156862745098 }} }}\n'
+                   f'layer {{ name: "img{i}s_aug" type: "DataAugmentation" bottom: "img{i}s" top: "img{i}_nomean" '
+                   f'augmentation_param {{ augment_during_test: true recompute_mean: 1000 mean_per_pixel: false '
+                   f'crop_width: $TARGET_WIDTH crop_height: $TARGET_HEIGHT }} }}\n'
+                   f'layer {{ name: "Resample{i + 1}" type: "Resample" bottom: "img{i}_nomean" top: "img{i}_aug" '
+                   f'resample_param {{ width: $ADAPTED_WIDTH height: $ADAPTED_HEIGHT type: LINEAR antialias: true }} }}\n')
+    out.append('layer { name: "pair" type: "Concat" bottom: "img0_aug" bottom: "img1_aug" top: "pair" }\n'
+               'layer { name: "predict" type: "Convolution" bottom: "pair" top: "predict_disp_itr2" '
+               'convolution_param { num_output: 1 kernel_size: 3 pad: 1 weight_filler { type: "gaussian" std: 0.1 } } }\n'
+               'layer { name: "Resample_out" type: "Resample" bottom: "predict_disp_itr2" top: "disp_resize" '
+               'resample_param { width: $TARGET_WIDTH height: $TARGET_HEIGHT type: LINEAR } }\n'
+               'layer { name: "Eltwise_out" type: "Eltwise" bottom: "disp_resize" top: "predict_disp_final_itr2" '
+               'eltwise_param { operation: SUM coeff: $SCALE_WIDTH } }\n'
+               f'layer {{ name: "PFMWriter_itr2" type: "PFMWriter" bottom: "predict_disp_final_itr2" '
+               f'writer_param {{ {writer} scale: 1.0 }} }}\n')
+    return "".join(out)
+
+
+def test_iresnet_rob_values_as_its_test_rob_py():
+    from msfnet_caffe.deploy import iresnet_rob_values
+
+    small = iresnet_rob_values(640, 480)  # 1.4 x 640 -> 896, 1.5 x 480 -> 768: under the cap
+    assert (small["$ADAPTED_WIDTH"], small["$ADAPTED_HEIGHT"], small["$SCALE_WIDTH"]) == ("896", "768", "0.71428571")
+    # Middlebury 2014 half size: 2112 x 1536 exceeds 1034496 pixels; s = 0.5647: width floor(18.6) = 18 -> 1152,
+    # height ceil(13.55) = 14 -> 896 (1152 x 896 = 1032192 fits, so the ceiling stands).
+    capped = iresnet_rob_values(1482, 994)
+    assert (capped["$ADAPTED_WIDTH"], capped["$ADAPTED_HEIGHT"]) == ("1152", "896")
+    assert iresnet_rob_values(1242, 375)["$ADAPTED_WIDTH"] == "1792"  # KITTI: 1792 x 576
+    assert (capped["$TARGET_FOLDER"], capped["$METHOD_NAME"], capped["$METHOD_NAME_MIRROR"]) == (
+        ".", "disp0iResNet_ROB", "disp0iResNet_ROB_s")
+    assert template_values(64, 64, "iresnet-rob", {"METHOD_NAME": "scene"})["$METHOD_NAME"] == "scene"
+
+
+def test_iresnet_rob_template_runs_as_test_rob_py_runs_it(tmp_path, pair, capsys):
+    template = tmp_path / "deploy_iResNet_ROB.tpl.prototxt"
+    template.write_text(iresnet_layout_template('folder: "$TARGET_FOLDER" prefix: "$METHOD_NAME" suffix: ""'))
+    out = tmp_path / "out"
+    assert main(["deploy", "--template", str(template), "--no-weights", "--script", "iresnet-rob", *pair,
+                 "--out", str(out)]) == 0, capsys.readouterr().err
+    printed = capsys.readouterr().out
+    assert "$ADAPTED_WIDTH = 192, $ADAPTED_HEIGHT = 128" in printed  # 1.4 x 100 -> 192, 1.5 x 70 -> 128
+    # iResNet's PFMWriter: a batch of one is folder/prefix suffix.pfm, no pass number (test_rob.py reads it so).
+    disparity = read_pfm(out / "disp0iResNet_ROB.pfm")
+    assert disparity.shape == (HEIGHT, WIDTH) and np.isfinite(disparity).all()
+    lists = [tmp_path / "l.txt", tmp_path / "r.txt"]
+    for path, image in zip(lists, pair):
+        path.write_text(f"{image}\n{image}\n")
+    assert main(["deploy", "--template", str(template), "--no-weights", "--script", "iresnet-rob",
+                 *map(str, lists), "--out", str(out)]) == 1
+    assert "--script iresnet-rob runs one pair (2 given)" in capsys.readouterr().err
+
+
+def test_a_variable_no_script_fills_is_set_on_the_command_line(tmp_path, pair, capsys):
+    # deploy_iresnet.tpl.prototxt numbers its files with $IMG_NUM, which none of iResNet's released scripts sets.
+    template = tmp_path / "deploy_iresnet.tpl.prototxt"
+    template.write_text(iresnet_layout_template('folder: "./results_itr2/" prefix: "iresnet-kitti-" '
+                                                'suffix: "$IMG_NUM"'))
+    out = tmp_path / "out"
+    assert main(["deploy", "--template", str(template), "--no-weights", *pair, "--out", str(out)]) == 1
+    assert "template variable $IMG_NUM is not one the deploy command fills" in capsys.readouterr().err
+    assert main(["deploy", "--template", str(template), "--no-weights", *pair, "--set", "IMG_NUM=_000004",
+                 "--out", str(out)]) == 0
+    assert read_pfm(out / "results_itr2" / "iresnet-kitti-0000000_000004.pfm").shape == (HEIGHT, WIDTH)
+
+
+def test_weights_with_the_template_s_layer_names_and_shapes_load_and_run(tmp_path, pair, capsys):
+    # A .caffemodel built from the template's declared shapes (the layout of a released iResNet model) loads by
+    # name, shape-checked, and gives what the net with those weights gives; a blob of another shape is one line.
+    from msfnet_caffe.deploy import template_values as values_of
+
+    text = iresnet_layout_template('folder: "$TARGET_FOLDER" prefix: "$METHOD_NAME" suffix: ""')
+    template = tmp_path / "deploy_iResNet_ROB.tpl.prototxt"
+    template.write_text(text)
+    lists = tmp_path / "lists" / "tmp"
+    lists.mkdir(parents=True)
+    for index, name in enumerate(("img1.txt", "img2.txt")):
+        (lists / name).write_text(pair[index] + "\n")
+    filled = parse(fill_template(text, values_of(WIDTH, HEIGHT, "iresnet-rob")), "t.prototxt")
+    weights = tmp_path / "iresnet_layout.caffemodel"
+    cwd = os.getcwd()
+    os.chdir(lists.parent)  # the ImageData layers read their lists when the net is built
+    try:
+        save(Net(filled, "TEST", seed=11), weights)  # every layer with blobs: its name and declared shapes
+        net = Net(filled, "TEST", seed=0)  # other initial weights, replaced by the file's
+        copy_from(net, weights)
+        net()
+        expected = net.blobs["predict_disp_final_itr2"][0, 0].detach().numpy().copy()  # the writer's bottom
+    finally:
+        os.chdir(cwd)
+    out = tmp_path / "out"
+    assert main(["deploy", "--template", str(template), "--weights", str(weights), "--script", "iresnet-rob", *pair,
+                 "--out", str(out)]) == 0, capsys.readouterr().err
+    np.testing.assert_array_equal(-read_pfm(out / "disp0iResNet_ROB.pfm"), expected)  # the writer negates
+    wrong = tmp_path / "wrong.caffemodel"
+    write_caffemodel(wrong, [("predict", "Convolution", [np.zeros((1, 6, 5, 5), np.float32), np.zeros(1, np.float32)])])
+    assert main(["deploy", "--template", str(template), "--weights", str(wrong), "--script", "iresnet-rob", *pair,
+                 "--out", str(out)]) == 1
+    assert "cannot copy blob 0 of layer 'predict': shape mismatch" in capsys.readouterr().err

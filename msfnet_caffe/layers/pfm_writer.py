@@ -29,9 +29,12 @@ __all__ = ["PFMWriterLayer", "WRITER_PARAMETER", "pfm_bytes", "pfm_file_name"]
 log = logging.getLogger("msfnet_caffe.layers.pfm_writer")
 
 def pfm_file_name(folder: str, prefix: str, suffix: str, iteration: int, item: int, num: int,
-                  extension: str = ".pfm") -> str:
+                  extension: str = ".pfm", *, number_single_items: bool = True) -> str:
     """The fork's name: ``folder/prefix%07d suffix.pfm`` of the net's iteration, with ``(%03d)`` of the batch
-    item after the number when the batch has more than one (FloatWriter's: ``.float3``)."""
+    item after the number when the batch has more than one (FloatWriter's: ``.float3``). Without
+    ``number_single_items`` (iResNet's Caffe) a batch of one is ``folder/prefix suffix.pfm``, with no number."""
+    if num == 1 and not number_single_items:
+        return f"{folder}/{prefix}{suffix}{extension}"
     number = f"{iteration:07d}" + (f"({item:03d})" if num > 1 else "")
     return f"{folder}/{prefix}{number}{suffix}{extension}"
 
@@ -64,6 +67,10 @@ class PFMWriterLayer(Layer):
     (0, 1, ...). Here the layer counts its forward passes (:attr:`iteration`, starting at 0), which gives the same
     numbers; :meth:`set_iter` sets it as the fork's ``Net::set_iter``.
 
+    iResNet's Caffe names a batch of one without the number (``folder/prefix suffix.pfm``, what its
+    ``test_rob.py`` reads back): :attr:`number_single_items` False (the deploy command's ``iresnet-rob`` script
+    sets it).
+
     The folder is created when missing (the fork runs ``mkdir -p``); each file is written atomically. A folder
     that cannot be created or written is one LayerError naming the file and the layer. An empty ``folder``
     without ``file`` is refused (the fork would write to the file system's root).
@@ -82,6 +89,7 @@ class PFMWriterLayer(Layer):
         super().__init__(spec)
         self.iteration = 0
         self.written: list[str] = []
+        self.number_single_items = True  # the fork's naming; iResNet's Caffe: False
 
     @staticmethod
     def file_bytes(planes: np.ndarray) -> bytes:
@@ -107,7 +115,8 @@ class PFMWriterLayer(Layer):
         num = data.shape[0]
         self.written = []
         for n in range(num):
-            path = p.file or pfm_file_name(p.folder, p.prefix, p.suffix, self.iteration, n, num, self.extension)
+            path = p.file or pfm_file_name(p.folder, p.prefix, p.suffix, self.iteration, n, num, self.extension,
+                                           number_single_items=self.number_single_items)
             where = self.param_location("file" if p.file else "folder")
             try:
                 os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
