@@ -15,15 +15,19 @@ is also a ``FileNotFoundError``; :class:`~msfnet_caffe.workers.WorkerError` a ``
   :class:`~msfnet_caffe.data.formats.DataError`, a training log without Caffe lines).
 - :class:`UsageError`: what was asked cannot be done (options that exclude each other, a value out of range).
 - :class:`MissingFileError`: ``path: no such <what> file`` for a file the caller named, wherever it is read.
+- :class:`OutOfMemoryError`: an allocation failed during the work (whichever allocator made it); the message
+  says where and how much (:func:`allocation_failure` recognises one).
 
 This module imports only the standard library (:mod:`msfnet_caffe.workers` builds on it).
 """
 from __future__ import annotations
 
 import os
+import re
 from typing import Any
 
-__all__ = ["FileError", "LocatedError", "MissingFileError", "MsfnetCaffeError", "UsageError", "require_file"]
+__all__ = ["FileError", "LocatedError", "MissingFileError", "MsfnetCaffeError", "OutOfMemoryError", "UsageError",
+           "allocation_failure", "require_file"]
 
 
 class MsfnetCaffeError(Exception):
@@ -76,6 +80,32 @@ class MissingFileError(MsfnetCaffeError, FileNotFoundError):
 
     def __reduce__(self):
         return type(self), (self.filename, self.what, self.reason)
+
+
+class OutOfMemoryError(MsfnetCaffeError, MemoryError):
+    """The work needed memory the machine (or the process's limit) could not give: one line that says where
+    (the layer and its input, or the pass) and how many bytes the failed allocation asked for."""
+
+
+# How an allocation failure reads: torch's default CPU allocator ("DefaultCPUAllocator: not enough memory: you
+# tried to allocate N bytes"), the project's caching allocator ("cannot map N bytes"), CUDA's ("CUDA out of
+# memory. Tried to allocate 1.20 GiB"), numpy's MemoryError.
+_ALLOCATION_FAILURE = re.compile(r"not enough memory|cannot map \d+ bytes|can't allocate memory|out of memory",
+                                 re.IGNORECASE)
+_REQUESTED_BYTES = re.compile(r"(\d+) bytes")
+
+
+def allocation_failure(error: BaseException) -> int | None:
+    """For an exception that is a failed memory allocation: the bytes it asked for (0 when the message does not
+    say); else None."""
+    if isinstance(error, OutOfMemoryError) or not isinstance(error, (MemoryError, RuntimeError,
+                                                                      MsfnetCaffeError)):
+        return None
+    text = str(error)
+    if not isinstance(error, MemoryError) and not _ALLOCATION_FAILURE.search(text):
+        return None
+    found = _REQUESTED_BYTES.search(text)
+    return int(found.group(1)) if found else 0
 
 
 def require_file(path: str | os.PathLike, what: str) -> str:

@@ -39,14 +39,46 @@ from torch import nn
 from msfnet_caffe.layers import registry
 from msfnet_caffe.layers.base import Layer, LayerError, Shape, shape_str
 from msfnet_caffe.proto.caffe import BLOB_SHAPE, NET_STATE, DimCheckMode, Phase
-from msfnet_caffe.errors import LocatedError
+from msfnet_caffe.errors import LocatedError, OutOfMemoryError, allocation_failure
 from msfnet_caffe.proto import Kind, Location, Message, MessageSchema, Params, field, parse_path_or_text
 from msfnet_caffe.proto.caffe_layers import V1_LAYER_PARAMETER
 from msfnet_caffe.proto.upgrade import upgrade_net
 
-__all__ = ["Net", "NetError", "ParamInfo"]
+__all__ = ["Net", "NetError", "ParamInfo", "out_of_memory"]
 
 log = logging.getLogger("msfnet_caffe.net")
+
+
+def _available_memory() -> str:
+    """``; MemAvailable 3.2 GiB`` from /proc/meminfo (nothing where it cannot be read), and the process's
+    address-space limit where one is set (``ulimit -v``, ``prlimit --as``)."""
+    text = ""
+    try:
+        with open("/proc/meminfo") as meminfo:
+            for line in meminfo:
+                if line.startswith("MemAvailable:"):
+                    text = f"; MemAvailable {int(line.split()[1]) * 1024 / 2 ** 30:.2f} GiB"
+                    break
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        import resource
+
+        limit = resource.getrlimit(resource.RLIMIT_AS)[0]
+        if limit != resource.RLIM_INFINITY:
+            text += f", the process's address-space limit {limit / 2 ** 30:.2f} GiB"
+    except (ImportError, OSError, ValueError):
+        pass
+    return text
+
+
+def out_of_memory(where: str, requested: int, shape=None) -> OutOfMemoryError:
+    """The one-line error of a failed allocation ``where`` (``in layer 'conv1' (Convolution)``) of
+    ``requested`` bytes (0: unknown), at an input of ``shape``."""
+    at = f" at input {'×'.join(str(d) for d in shape)}" if shape is not None else ""
+    need = f": needed {requested} bytes ({requested / 2 ** 30:.2f} GiB) more" if requested else ""
+    return OutOfMemoryError(f"out of memory {where}{at}{need}{_available_memory()}: run it on smaller inputs, or "
+                            f"where more memory is free")
 
 
 class NetError(LocatedError, ValueError):
@@ -406,16 +438,22 @@ class Net(nn.Module):
                     history[split] = [value]
                 bottoms.append(value.detach() if i in detached else value)
             modes = self._in_place_modes.get(layer_index) if self.in_place and not self.keep_history else None
-            if modes is not None and modes[torch.is_grad_enabled()]:
-                # Caffe's top == bottom: the layer writes its top over the value it replaces (no other layer
-                # reads that value; see _plan_in_place), which saves a pass's allocation and memory traffic.
-                layer.overwrite_bottom = True
-                try:
+            try:
+                if modes is not None and modes[torch.is_grad_enabled()]:
+                    # Caffe's top == bottom: the layer writes its top over the value it replaces (no other layer
+                    # reads that value; see _plan_in_place), which saves a pass's allocation and memory traffic.
+                    layer.overwrite_bottom = True
+                    try:
+                        outputs = layer(*bottoms)
+                    finally:
+                        layer.overwrite_bottom = False
+                else:
                     outputs = layer(*bottoms)
-                finally:
-                    layer.overwrite_bottom = False
-            else:
-                outputs = layer(*bottoms)
+            except (RuntimeError, MemoryError, LocatedError) as error:
+                requested = allocation_failure(error)
+                if requested is None:
+                    raise
+                raise out_of_memory(f"in {spec.subject}", requested, bottoms[0].shape if bottoms else None) from None
             for top, value in zip(spec.tops, outputs):
                 blobs[top] = value
                 if self.keep_history:

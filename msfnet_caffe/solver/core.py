@@ -51,8 +51,8 @@ import torch
 from msfnet_caffe.atomic import FileGroup
 from msfnet_caffe.caffemodel import SolverState, caffemodel_chunks, encode_solverstate, read_solverstate
 from msfnet_caffe.device import select_device as _select_device
-from msfnet_caffe.errors import MsfnetCaffeError
-from msfnet_caffe.net import Net
+from msfnet_caffe.errors import MsfnetCaffeError, allocation_failure
+from msfnet_caffe.net import Net, out_of_memory
 from msfnet_caffe.net_io import copy_from, to_caffe_layers
 from msfnet_caffe.ops.solver_update import fused_update_applies
 from msfnet_caffe.proto import Message, SchemaError, to_text
@@ -344,7 +344,14 @@ class Solver:
             return f32(0)
         loss = self.net.loss()
         if loss.requires_grad:
-            loss.backward()
+            try:
+                loss.backward()
+            except (RuntimeError, MemoryError) as error:
+                requested = allocation_failure(error)
+                if requested is None:
+                    raise
+                raise out_of_memory(f"in the backward pass of iteration {self.iter} of net '{self.net.name}'",
+                                    requested) from None
         return f32(loss.item())
 
     def _update_smoothed_loss(self, loss: f32, start_iter: int) -> None:
