@@ -126,10 +126,11 @@ CLAIMS = (
     Claim("Table 5", "dispnetc", "msfnet", "DispNetC above MSFNet"),
 )
 
-# The CPU scale's one schedule for every row (docs/reproduction.md): Adam at the demo's rate, halved at 1000 and
-# 2000 iterations, 2500 in all. On the demo's curve MSFNet sits on its plateau (about 2.9 px) until the rate
-# first halves and falls below 2 px within about a thousand iterations after it.
-CPU_SCHEDULE = {"base_lr": 0.0005, "stepvalues": (1000, 2000), "gamma": 0.5, "max_iter": 2500, "snapshot": 250}
+# The CPU scale's one schedule for every row (docs/reproduction.md): Adam at the demo's rate, halved at 1500 and
+# 2500 iterations, 3500 in all. On the demo's curve MSFNet leaves its plateau (about 2.9 px) once the rate halves
+# and is below 2 px after about 2850 iterations; a first run of 2500 iterations (halved at 1000 and 2000) ended
+# at 2.23 px.
+CPU_SCHEDULE = {"base_lr": 0.0005, "stepvalues": (1500, 2500), "gamma": 0.5, "max_iter": 3500, "snapshot": 250}
 CPU_BATCH, CPU_CROP = 2, (128, 128)
 
 SOLVER_TEMPLATE = """# {description}: the reproduction's {scale}-scale job, seed {seed} (msfnet-caffe reproduce).
@@ -212,10 +213,13 @@ class Settings:
     gpu: str | None = None
 
     def manifest(self) -> dict:
-        # Paths as given (relative to the current directory, as Caffe's), so that a checkout elsewhere resumes.
+        # Paths as given (relative to the current directory, as Caffe's), so that a checkout elsewhere resumes;
+        # the CPU schedule itself, so that a version of this program with another one does not mix its jobs in.
+        schedule = _cpu_schedule(self.iterations) if self.scale == "cpu" else None
         return {"format": MANIFEST_FORMAT, "version": 1, "scale": self.scale, "rows": self.rows,
                 "seeds": self.seeds, "root": self.root, "train_list": self.train_list, "test_list": self.test_list,
-                "iterations": self.iterations, "test_pairs": self.test_pairs, "workers": self.workers}
+                "iterations": self.iterations, "test_pairs": self.test_pairs, "workers": self.workers,
+                "schedule": None if schedule is None else {**schedule, "stepvalues": list(schedule["stepvalues"])}}
 
     def command_line(self, gpu: str) -> list[str]:
         """The ``reproduce`` arguments of these settings, on device ``gpu``."""

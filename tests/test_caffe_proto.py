@@ -404,9 +404,11 @@ def test_a_truly_unknown_type_lists_the_known_types():
 
 
 def test_layer_type_facts_are_consistent():
-    known = cl.CAFFE_LAYER_TYPES | cl.FORK_LAYER_TYPES | cl.IRESNET_LAYER_TYPES | {"StereoData", "DisparityWarp"}
+    known = (cl.CAFFE_LAYER_TYPES | cl.FORK_LAYER_TYPES | cl.IRESNET_LAYER_TYPES | cl.CRL_LAYER_TYPES
+             | {"StereoData", "DisparityWarp"})
     assert set(registered_types()) <= known
     assert not cl.CAFFE_LAYER_TYPES & cl.FORK_LAYER_TYPES and not cl.IRESNET_LAYER_TYPES & cl.FORK_LAYER_TYPES
+    assert not cl.CRL_LAYER_TYPES & (cl.CAFFE_LAYER_TYPES | cl.FORK_LAYER_TYPES | cl.IRESNET_LAYER_TYPES)
     assert set(cl.PARAM_READERS) == set(cl.layer_parameter_messages())
     for readers in cl.PARAM_READERS.values():
         assert set(readers) <= known

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 from fractions import Fraction
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -20,6 +21,7 @@ from msfnet_caffe.data.formats import write_image
 from msfnet_caffe.inference import DisparityPredictor, predictor_for
 from msfnet_caffe.proto import parse
 
+REPO = Path(__file__).resolve().parent.parent
 HEIGHT, WIDTH = 64, 358  # a fifth of deploy_kitti.prototxt's 320 x 1792
 
 # CRL's feeds and output around a few layers: the output reads all four feeds, the right image through Remap.
@@ -167,7 +169,7 @@ def test_crl_files_are_recognised_and_others_are_not(crl_files):
     model, weights = crl_files
     assert is_crl_deploy(parse(CRL_SHAPED))
     assert isinstance(predictor_for(model, weights), CRLScript)
-    assert isinstance(predictor_for("prototxt/msfnet_deploy.prototxt", None, allow_random_weights=True),
+    assert isinstance(predictor_for(REPO / "prototxt" / "msfnet_deploy.prototxt", None, allow_random_weights=True),
                       DisparityPredictor)
 
 

@@ -6,7 +6,9 @@ changed; the table's orderings and seed spread."""
 from __future__ import annotations
 
 import csv
+import json
 import os
+import shutil
 import signal
 import time
 from pathlib import Path
@@ -108,9 +110,21 @@ def test_a_re_run_with_other_arguments_is_refused_naming_the_difference(uninterr
     argv = ["reproduce", *TINY, "--root", str(tiny_set), "--out", str(uninterrupted)]
     line = one_error_line(capsys, [*argv[:argv.index("--iterations")], "--iterations", "5",
                                    *argv[argv.index("--iterations") + 2:]])
-    assert "this folder holds a reproduction asked with other arguments (iterations 4 there, 5 now)" in line
+    assert "this folder holds a reproduction asked with other arguments (iterations 4 there, 5 now; " in line
     line = one_error_line(capsys, [*argv, "--seeds", "2"])
     assert "seeds {'dispnetc': 1, '1stack': 1} there, {'dispnetc': 2, '1stack': 2} now" in line
+
+
+def test_a_folder_made_with_another_schedule_is_refused(uninterrupted, tiny_set, capsys, tmp_path):
+    # The schedule is the program's, not an argument: a version with another one must not mix its jobs in.
+    out = tmp_path / "out"
+    shutil.copytree(uninterrupted, out)
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["schedule"]["max_iter"] == 4 and manifest["schedule"]["base_lr"] == 0.0005
+    manifest["schedule"]["stepvalues"] = [2]
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    line = one_error_line(capsys, ["reproduce", *TINY, "--root", str(tiny_set), "--out", str(out)])
+    assert "schedule {" in line and "'stepvalues': [2]" in line
 
 
 def test_missing_inputs_are_one_line_before_any_training(tmp_path, capsys):

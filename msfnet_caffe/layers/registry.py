@@ -11,6 +11,7 @@ from msfnet_caffe.proto import Kind, Location, Message, MessageSchema, Params, f
 from msfnet_caffe.proto.caffe import Phase
 from msfnet_caffe.proto.caffe_layers import (
     CAFFE_LAYER_TYPES,
+    CRL_LAYER_TYPES,
     FORK_LAYER_TYPES,
     IRESNET_LAYER_TYPES,
     LAYER_PARAMETER,
@@ -110,6 +111,8 @@ def _defined_by(type_name: str) -> str | None:
         return "the lmb-freiburg Caffe fork (DispNet / FlowNet)"
     if type_name in IRESNET_LAYER_TYPES:
         return "iResNet's Caffe fork"
+    if type_name in CRL_LAYER_TYPES:
+        return "CRL's Caffe fork"
     return None
 
 

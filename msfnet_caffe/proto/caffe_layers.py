@@ -16,7 +16,8 @@ What is here:
   string), as ``upgrade_proto.cpp`` maps them;
 - facts about layer types: :data:`CAFFE_LAYER_TYPES` (the types BVLC master registers),
   :data:`FORK_LAYER_TYPES` (the fork's), :data:`IRESNET_LAYER_TYPES` (iResNet's, whose published training files
-  build on the fork), :data:`PARAM_READERS` (which types read which ``xxx_param``).
+  build on the fork), :data:`CRL_LAYER_TYPES` (CRL's, on the fork too), :data:`PARAM_READERS` (which types read
+  which ``xxx_param``).
 
 An enum that several messages declare with the same names and numbers (``Engine``, ``PoolMethod``) is one
 class; ConvolutionParameter's and PoolingParameter's own ``Engine`` keep the names the layers had
@@ -40,6 +41,7 @@ from .schema import Kind, MessageSchema, field
 
 __all__ = [
     "CAFFE_LAYER_TYPES",
+    "CRL_LAYER_TYPES",
     "FORK_LAYER_TYPES",
     "IRESNET_LAYER_TYPES",
     "LAYER_PARAMETER",
@@ -1060,6 +1062,9 @@ FORK_LAYER_TYPES = frozenset({
 
 # The layer types iResNet's Caffe (leonzfa/iResNet, built on the fork) adds and its published files use.
 IRESNET_LAYER_TYPES = frozenset({"DataSwitch", "RandomCrop"})
+
+# The layer types CRL's Caffe (Artifineuro/crl, built on the fork) adds and its released deploy file uses.
+CRL_LAYER_TYPES = frozenset({"Remap"})
 
 
 # ---------------------------------------------------------------------------------------------------------------
