@@ -68,13 +68,18 @@ def dispnet_values(width: int, height: int) -> dict[str, str]:
     """The DispNet fork's demo script's replacements for images of ``width`` × ``height``, as the text it writes."""
     adapted_width = math.ceil(width / DIVISOR) * DIVISOR
     adapted_height = math.ceil(height / DIVISOR) * DIVISOR
+    return {**_size_values(width, height, adapted_width, adapted_height),
+            "$SCALE_HEIGHT": "%.8f" % (height / adapted_height)}
+
+
+def _size_values(width: int, height: int, adapted_width: int, adapted_height: int) -> dict[str, str]:
+    """The size variables both scripts write, as the text they write."""
     return {
         "$ADAPTED_WIDTH": "%d" % adapted_width,
         "$ADAPTED_HEIGHT": "%d" % adapted_height,
         "$TARGET_WIDTH": "%d" % width,
         "$TARGET_HEIGHT": "%d" % height,
         "$SCALE_WIDTH": "%.8f" % (width / adapted_width),
-        "$SCALE_HEIGHT": "%.8f" % (height / adapted_height),
     }
 
 
@@ -99,11 +104,7 @@ def iresnet_rob_values(width: int, height: int) -> dict[str, str]:
             adapted_height = height_up
     name = "disp0" + IRESNET_METHOD
     return {
-        "$ADAPTED_WIDTH": "%d" % adapted_width,
-        "$ADAPTED_HEIGHT": "%d" % adapted_height,
-        "$TARGET_WIDTH": "%d" % width,
-        "$TARGET_HEIGHT": "%d" % height,
-        "$SCALE_WIDTH": "%.8f" % (width / adapted_width),
+        **_size_values(width, height, adapted_width, adapted_height),
         "$TARGET_FOLDER": ".",
         "$METHOD_NAME": name,
         "$METHOD_NAME_MIRROR": name + "_s",
