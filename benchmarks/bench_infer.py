@@ -14,7 +14,9 @@ the peak resident set size (VmHWM from /proc/self/status; not ru_maxrss, which L
 parent), builds the predictor (the net's weights are random, drawn by Caffe's fillers: the time of a forward
 pass does not depend on their values) or the matcher, then runs one warm-up call and ``--repeats`` timed calls
 (time.perf_counter) and notes VmHWM again. The table gives min and median, the net / SGBM ratio of the mins,
-and the peaks with their excess over the process before the build.
+and the peaks with their excess over the process before the build. The net is measured twice: as ``infer`` runs
+it (a forward without gradients lets go of each blob after its last reader) and with every blob kept
+(``keep_blobs=True``, Caffe's behaviour), whose peak is the column ``kept``.
 
     python benchmarks/bench_infer.py [--quick] [--repeats N] [--threads T] [--model DEPLOY] [--json PATH]
 
@@ -59,8 +61,9 @@ def child(args) -> None:
         cv2.setNumThreads(args.threads)
     pair = render_sample(0, "TEST", 0, args.height, args.width)
     before = peak_rss_kib()
-    if args.child == "net":
+    if args.child in ("net", "net-kept"):
         predictor = DisparityPredictor(args.model, None, allow_random_weights=True)
+        predictor.net.keep_blobs = args.child == "net-kept"
         predictor.net_for(*padded_size(args.height, args.width))
         left, right = pair.left.astype(np.float32), pair.right.astype(np.float32)
 
@@ -105,7 +108,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=None, help="torch and OpenCV threads (default: theirs)")
     parser.add_argument("--model", default=str(REPO / "prototxt" / "msfnet_deploy.prototxt"))
     parser.add_argument("--json", default=None, help="also write every figure to this file")
-    parser.add_argument("--child", choices=["net", "sgbm"], help=argparse.SUPPRESS)
+    parser.add_argument("--child", choices=["net", "net-kept", "sgbm"], help=argparse.SUPPRESS)
     parser.add_argument("--height", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--width", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--disparities", type=int, help=argparse.SUPPRESS)
@@ -129,19 +132,21 @@ def main() -> None:
     results = {"model": args.model, "repeats": args.repeats, "warmup": args.warmup, "machine": machine.as_dict(),
                "cases": {}}
     header = (f"{'case':<10}{'net min':>9}{'median':>9}{'SGBM min':>10}{'median':>9}{'net/SGBM':>10}"
-              f"{'net peak':>10}{'weights':>9}{'run':>8}{'SGBM peak':>11}{'run':>8}")
+              f"{'net peak':>10}{'weights':>9}{'run':>8}{'kept':>7}{'run':>8}{'SGBM peak':>11}{'run':>8}")
     lines = []
     for name, height, width, disparities in CASES:
         started = time.perf_counter()
         net = measure("net", height, width, disparities, args)
+        kept = measure("net-kept", height, width, disparities, args)
         sgbm = measure("sgbm", height, width, disparities, args)
         results["cases"][name] = {"height": height, "width": width, "sgbm_disparities": disparities, "net": net,
-                                  "sgbm": sgbm}
+                                  "net_every_blob_kept": kept, "sgbm": sgbm}
         net_min, sgbm_min = min(net["times_s"]), min(sgbm["times_s"])
         lines.append(f"{name:<10}{net_min:>8.2f}s{statistics.median(net['times_s']):>8.2f}s{sgbm_min:>9.3f}s"
                      f"{statistics.median(sgbm['times_s']):>8.3f}s{net_min / sgbm_min:>9.1f}x"
                      f"{gib(net['peak_kib']):>10}{gib(net['built_kib'] - net['before_kib'], '+'):>9}"
-                     f"{gib(net['peak_kib'] - net['built_kib'], '+'):>8}{gib(sgbm['peak_kib']):>11}"
+                     f"{gib(net['peak_kib'] - net['built_kib'], '+'):>8}{gib(kept['peak_kib']):>7}"
+                     f"{gib(kept['peak_kib'] - kept['built_kib'], '+'):>8}{gib(sgbm['peak_kib']):>11}"
                      f"{gib(sgbm['peak_kib'] - sgbm['before_kib'], '+'):>8}")
         print(f"  {name}: measured in {time.perf_counter() - started:.0f} s (threads: torch {net['torch_threads']}, "
               f"OpenCV {sgbm['cv2_threads']})", flush=True)
@@ -149,7 +154,7 @@ def main() -> None:
     for line in lines:
         print(line)
     print("GiB. weights: the net's build (its parameters); run: the excess of the calls over the process before "
-          "them (activations; SGBM's buffers).")
+          "them (activations; SGBM's buffers); kept: the net with every blob kept (keep_blobs=True, as Caffe).")
     print("375x1242 runs the net at 384x1280 (padded to multiples of 64) and crops back; SGBM runs at 375x1242.")
     if args.json:
         with open(args.json, "w") as handle:

@@ -22,8 +22,9 @@ malloc itself (:func:`msfnet_caffe.allocator.cli_tuning`); ``-v`` logs what it d
         Top shape: 2 6 9 11 (1188)
         Parameters: 222  FLOPs: 85536
 
-then ``Total parameters: ...`` and ``Total FLOPs: ...``. Shapes are Caffe's (N C H W) with their count, as
-Caffe's log prints them. A layer's parameter count is the number of values in its blobs; the total counts a
+then ``Total parameters: ...``, ``Total FLOPs: ...`` and the memory the net needs at these shapes
+(:meth:`msfnet_caffe.net.Net.memory_estimate`: its parameters, a forward without gradients, a forward + backward).
+Shapes are Caffe's (N C H W) with their count, as Caffe's log prints them. A layer's parameter count is the number of values in its blobs; the total counts a
 shared parameter once.
 
 Forward FLOPs (:func:`layer_flops`) are each layer's own count, :meth:`msfnet_caffe.layers.base.Layer.flops`
@@ -121,6 +122,7 @@ def _cmd_net(args: argparse.Namespace, out) -> None:
     unique = {id(p): p for layer in net.layers for p in layer.blobs}
     print(f"Total parameters: {sum(p.numel() for p in unique.values())}", file=out)
     print(f"Total FLOPs: {total_flops}", file=out)
+    print(f"Memory (estimated from the shapes): {net.memory_estimate().describe()}", file=out)
 
 
 def _add_net_command(commands) -> None:
@@ -377,9 +379,14 @@ def _method_maker(args: argparse.Namespace, *, task: str, one: bool = False):
     weights = require_file(args.weights, "weights") if args.weights else None
     device = select_device(args.gpu, task=task)
 
+    max_pixels = getattr(args, "max_pixels", None)
+    if max_pixels is not None and "net" not in names:
+        raise UsageError("--max-pixels is the net's: it goes with --model")
+
     def build(classical_max_disparity: int):
         return make_methods(names, model=model, weights=weights, device=device,
-                            classical_max_disparity=args.classical_max_disparity or classical_max_disparity)
+                            classical_max_disparity=args.classical_max_disparity or classical_max_disparity,
+                            max_pixels=max_pixels)
 
     return build
 
@@ -494,6 +501,18 @@ def _cmd_infer(args: argparse.Namespace, out) -> None:
           interpolate=not args.no_interpolate, progress=args.progress, out=out)
 
 
+def _pixel_count(text: str) -> int:
+    """``--max-pixels``: a whole number, or one with K or M (thousand, million): ``2M``, ``1.5M``, ``800K``."""
+    factor = {"k": 10 ** 3, "m": 10 ** 6}.get(text[-1:].lower(), 1)
+    try:
+        value = float(text[:-1] if factor > 1 else text) * factor
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a pixel count (e.g. 2000000 or 2M), got {text!r}") from None
+    if not value >= 1:
+        raise argparse.ArgumentTypeError(f"expected at least 1 pixel, got {text!r}")
+    return int(value)
+
+
 def _add_infer_command(commands) -> None:
     infer = commands.add_parser("infer", help="disparity maps (PFM, KITTI PNG, colour) for stereo pairs; KITTI "
                                               "submission",
@@ -521,6 +540,9 @@ def _add_infer_command(commands) -> None:
     infer.add_argument("--color-max", type=float, metavar="D",
                        help="disparity shown white in the colour maps (default: the ground truth's maximum, else "
                             "the prediction's)")
+    infer.add_argument("--max-pixels", type=_pixel_count, metavar="N",
+                       help="run a pair of more than N pixels (e.g. 2000000 or 2M) resized to at most N, aspect "
+                            "kept; its disparity is resized back and scaled by the width ratio")
     infer.add_argument("--kitti-submission", metavar="DIR", help="write DIR/disp_0/NNNNNN_10.png for the 200 "
                                                                  "KITTI 2015 test pairs")
     infer.add_argument("--kitti-root", metavar="ROOT", help="the KITTI 2015 stereo folder (holding testing/)")

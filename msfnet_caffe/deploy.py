@@ -271,6 +271,7 @@ def run_deploy(template: str | os.PathLike, weights: str | os.PathLike | None, l
     after each forward pass."""
     import time
 
+    from msfnet_caffe.memory import require_fits
     from msfnet_caffe.net import Net
     from msfnet_caffe.net_io import copy_from
 
@@ -298,6 +299,8 @@ def run_deploy(template: str | os.PathLike, weights: str | os.PathLike | None, l
         message = parse(filled, template)
         _rebase(message, work, out_dir)
         net = Net(message, "TEST")
+        require_fits(net.memory_estimate().forward, f"the deploy net's forward at {width} x {height}",
+                     "run it on smaller images, or where more memory is free", device)
         if weights is not None:
             copy_from(net, weights)
         net.to(device)

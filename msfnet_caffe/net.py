@@ -23,8 +23,14 @@ A legacy file whose layers are V1 ``layers { }`` is upgraded first, as Caffe's U
 (:mod:`msfnet_caffe.proto.upgrade`; the upgrade is logged). A layer type that Caffe or the fork defines but this
 project does not implement fails when its layer is built (an excluded layer is never built).
 
-Shape inference runs at build time and logs Caffe's lines (``Top shape: 2 6 9 11 (1188)``). Every error is a
-SchemaError or LayerError that names the file, line and column, and the layer and blob concerned.
+Shape inference runs at build time and logs Caffe's lines (``Top shape: 2 6 9 11 (1188)``); ``Net.reshape``
+runs it again for new fed shapes, as Caffe's ``Net::Reshape`` does. Every error is a SchemaError or LayerError
+that names the file, line and column, and the layer and blob concerned.
+
+Memory: a forward without gradients lets go of each blob once the last layer that reads it has run (the outputs,
+the fed blobs and the weighted tops stay), so inference holds only what is still to be read; Caffe keeps every
+blob, which ``keep_blobs=True`` (or ``keep_history=True``) restores for inspection. A forward with autograd keeps
+every blob, as the backward needs most of them.
 """
 from __future__ import annotations
 
@@ -37,9 +43,10 @@ import torch
 from torch import nn
 
 from msfnet_caffe.layers import registry
-from msfnet_caffe.layers.base import Layer, LayerError, Shape, shape_str
+from msfnet_caffe.layers.base import Layer, LayerError, Shape, count, shape_str
 from msfnet_caffe.proto.caffe import BLOB_SHAPE, NET_STATE, DimCheckMode, Phase
 from msfnet_caffe.errors import LocatedError, OutOfMemoryError, allocation_failure
+from msfnet_caffe.memory import MemoryEstimate
 from msfnet_caffe.proto import Kind, Location, Message, MessageSchema, Params, field, parse_path_or_text
 from msfnet_caffe.proto.caffe_layers import V1_LAYER_PARAMETER
 from msfnet_caffe.proto.upgrade import upgrade_net
@@ -116,6 +123,21 @@ class ParamInfo:
     decay_mult: float
 
 
+class _Blobs(dict):
+    """``Net.blobs``: blob name -> its value in the last pass. A name a pass without gradients let go of (see
+    :meth:`Net.forward`) is a KeyError that says so."""
+
+    def __init__(self, *args):
+        super().__init__(*args)
+        self.released: set[str] = set()
+
+    def __missing__(self, name: str):
+        if name in self.released:
+            raise KeyError(f"blob {name!r} was let go of after its last reader, as a pass without gradients does; "
+                           f"build the Net with keep_blobs=True to keep every blob") from None
+        raise KeyError(name)
+
+
 class _BlobReader(NamedTuple):
     """A layer reading a blob: the layer's index in the net and the bottom's index in the layer."""
 
@@ -132,6 +154,7 @@ class _BlobVersion:
     producer: str
     top_index: int
     readers: list[_BlobReader]
+    producer_index: int = -1  # the producing layer's index; -1 for a net input
 
 
 def _rule_met(rule: Params, phase: Phase, level: int, stages: frozenset[str]) -> bool:
@@ -152,18 +175,24 @@ class Net(nn.Module):
     file name but names none is a FileNotFoundError naming it).
 
     ``forward(**feeds)`` takes the fed blobs by name (net inputs and Input layers' tops) and returns the output
-    blobs by name; afterwards ``blobs`` holds every blob of that pass (its last value) and, with
+    blobs by name; afterwards ``blobs`` holds every blob of that pass (its last value; after a pass without
+    gradients only the outputs, the fed blobs and the weighted tops, unless ``keep_blobs=True``) and, with
     ``keep_history=True``, ``blob_history`` every value a blob name was bound to, in order (more than one for
     in-place layers) and the split readers' aliases (else it is empty). ``layers`` / ``layer_names`` are in
     execution order, ``params[layer]`` is the layer's list of Caffe blobs (weight, bias) in Caffe's shapes.
     A layer may have no name, as in Caffe: its ``layer_names`` entry is ``""`` and messages call it by its
-    index (``layer #7 (Silence)``); the Net keys its own per-layer state by index.
+    index (``layer #7 (Silence)``); the Net keys its own per-layer state by index. :meth:`reshape` gives the fed
+    blobs new shapes (one net for inputs of any size).
     """
 
     def __init__(self, model: str | os.PathLike | Message, phase: Phase | int | str = Phase.TEST, *, level: int = 0,
                  stages: Iterable[str] = (), seed: int | None = None, keep_history: bool = False,
-                 in_place: bool = True):
+                 in_place: bool = True, keep_blobs: bool = False):
         super().__init__()
+        # Keep every blob of a pass without gradients in ``blobs``, as Caffe does; by default such a pass lets go
+        # of a blob once its last reader has run (see forward), so that inference holds only what is still to
+        # be read. A pass with autograd keeps every blob either way (the backward holds most of them).
+        self.keep_blobs = keep_blobs
         # Every value of every blob and the split readers' own views (tests, debugging); off by default, since
         # holding the values an in-place layer replaced costs memory and time that Caffe does not spend.
         self.keep_history = keep_history
@@ -209,6 +238,7 @@ class Net(nn.Module):
             if len(version.readers) > 1:
                 for k, reader in enumerate(version.readers):
                     self._split_names[reader] = f"{version.blob}_{version.producer}_{version.top_index}_split_{k}"
+        self._released_after = self._plan_release()
         log.info("Network initialization done.")
 
     # --- building -------------------------------------------------------------------------------------------
@@ -246,7 +276,7 @@ class Net(nn.Module):
                 raise NetError(net.location_of("input"), f"input '{name}' is declared twice")
             self.blob_shapes[name] = shape
             self.fed_blobs[name] = shape
-            self._new_version(name, "input", names.index(name))
+            self._new_version(name, "input", names.index(name), -1)
             log.info("Input %s: %s", name, shape_str(shape))
 
     def _included(self, layer: Params) -> bool:
@@ -296,7 +326,7 @@ class Net(nn.Module):
         weights = self._loss_weights(layer)
         for index, (top, shape, weight) in enumerate(zip(spec.tops, top_shapes, weights)):
             self.blob_shapes[top] = shape
-            self._new_version(top, spec.name, index)
+            self._new_version(top, spec.name, index, len(self.layers))
             log.info("Top shape: %s", shape_str(shape))
             if weight:
                 self.loss_weights[top] = weight
@@ -334,8 +364,21 @@ class Net(nn.Module):
         if any(modes):
             self._in_place_modes[len(self.layers)] = modes
 
-    def _new_version(self, blob: str, producer: str, top_index: int) -> None:
-        version = _BlobVersion(blob, producer, top_index, [])
+    def _plan_release(self) -> dict[int, tuple[str, ...]]:
+        """Layer index -> the blobs a pass without gradients lets go of once that layer has run: the values whose
+        last reader it is, unless the layer rebinds the name (in place: the name then holds its new value).
+        Fed blobs (the caller holds them) and weighted tops (:meth:`loss` reads them) are kept."""
+        plan: dict[int, list[str]] = {}
+        for version in self._all_versions:
+            if not version.readers or version.blob in self.fed_blobs or version.blob in self.loss_weights:
+                continue
+            last = version.readers[-1].layer
+            if version.blob not in self.layers[last].spec.tops:
+                plan.setdefault(last, []).append(version.blob)
+        return {index: tuple(names) for index, names in plan.items()}
+
+    def _new_version(self, blob: str, producer: str, top_index: int, producer_index: int) -> None:
+        version = _BlobVersion(blob, producer, top_index, [], producer_index)
         self._versions[blob] = version
         self._all_versions.append(version)
 
@@ -409,6 +452,131 @@ class Net(nn.Module):
         except ValueError:
             raise KeyError(f"net {self.name!r} has no layer {name!r}") from None
 
+    def reshape(self, **input_shapes: Iterable[int]) -> None:
+        """Caffe's ``Net::Reshape`` after its fed blobs were reshaped (pycaffe's ``net.blobs['x'].reshape(...)``
+        then ``net.reshape()``): gives the named fed blobs (net inputs, Input layers' tops) new shapes and runs
+        every layer's shape rule and its checks again (:meth:`Layer.reshape`), keeping the parameters, so that
+        one net serves inputs of any size. ``blob_shapes`` and ``fed_blobs`` then hold the new shapes; a shape
+        a layer refuses is its LayerError, and leaves the net as it was."""
+        fed, shapes, _ = self._propagate_shapes(input_shapes)
+        self.fed_blobs, self.blob_shapes = fed, shapes
+        self.blobs, self.blob_history = {}, {}  # the last pass's values have the old shapes
+
+    def _propagate_shapes(self, input_shapes: Mapping[str, Iterable[int]]):
+        """The fed shapes with ``input_shapes`` applied, every blob's (last) shape and each layer's (bottom shapes,
+        top shapes) (None for a layer whose tops are fed), by every layer's shape rule; nothing is changed."""
+        unknown = sorted(name for name in input_shapes if name not in self.fed_blobs)
+        if unknown:
+            raise NetError(None, f"net {self.name!r}: reshape takes the fed blobs {sorted(self.fed_blobs)}, not "
+                                 f"{unknown}")
+        fed = dict(self.fed_blobs)
+        for name, shape in input_shapes.items():
+            shape = tuple(int(d) for d in shape)
+            if any(d < 0 for d in shape):
+                raise NetError(None, f"net {self.name!r}: blob '{name}' cannot take the negative shape {list(shape)}")
+            fed[name] = shape
+        shapes = dict(fed)
+        per_layer: list[tuple[list[Shape], list[Shape]] | None] = []
+        for layer in self.layers:
+            if layer.feeds_tops:
+                per_layer.append(None)
+                continue
+            bottoms = [shapes[bottom] for bottom in layer.spec.bottoms]
+            tops = layer.reshape(bottoms)
+            shapes.update(zip(layer.spec.tops, tops))
+            per_layer.append((bottoms, tops))
+        return fed, shapes, per_layer
+
+    def memory_estimate(self, **input_shapes: Iterable[int]) -> MemoryEstimate:
+        """The bytes a forward without gradients and a forward + backward need at the current fed shapes, or at
+        ``input_shapes`` (as :meth:`reshape` takes them; the net is not changed), from the shapes alone
+        (:mod:`msfnet_caffe.memory`). The forward follows this net's own plan: the blobs alive at once as
+        :meth:`forward` lets go of them, in-place layers writing over their bottom, plus the running layer's
+        workspace (:meth:`Layer.workspace_bytes`); the forward + backward keeps every blob and adds the
+        gradients alive at once, walking the layers backwards, and the parameters' gradients."""
+        fed, _, per_layer = self._propagate_shapes(input_shapes)
+        unique = {id(p): p for p in self.parameters()}
+        itemsize = next((p.element_size() for p in unique.values()), 4)
+        parameters = sum(p.numel() * p.element_size() for p in unique.values())
+
+        def new_tops(index: int, autograd: bool) -> list[int]:
+            layer, (bottoms, tops) = self.layers[index], per_layer[index]
+            sizes = list(layer.top_bytes(bottoms, tops, itemsize))
+            modes = self._in_place_modes.get(index) if self.in_place and not self.keep_history else None
+            if modes is not None and modes[autograd]:
+                sizes[0] = 0  # written over its bottom's tensor
+            return sizes
+
+        fed_bytes = sum(count(shape) * itemsize for shape in fed.values())
+        # A forward without gradients: what is alive before, during and after each layer.
+        live, forward_peak, current = fed_bytes, fed_bytes, {}
+        release = {} if self.keep_blobs or self.keep_history else self._released_after
+        for index, layer in enumerate(self.layers):
+            if per_layer[index] is None:
+                continue
+            sizes = new_tops(index, False)
+            bottoms, tops = per_layer[index]
+            forward_peak = max(forward_peak, live + sum(sizes) + layer.workspace_bytes(bottoms, tops, itemsize))
+            live += sum(sizes)
+            for top, size in zip(layer.spec.tops, sizes):
+                if size and top in current and top in layer.spec.bottoms:
+                    live -= current[top]  # an in-place top in a tensor of its own: the old value goes
+                current[top] = current.get(top, 0) if not size else size
+            for name in release.get(index, ()):
+                live -= current.pop(name, 0)
+        # A forward + backward: every blob stays; then the gradients, from the last layer back to the first.
+        version_bytes: dict[int, int] = {}
+        for version in self._all_versions:
+            if version.producer_index >= 0 and per_layer[version.producer_index] is not None:
+                sizes = new_tops(version.producer_index, True)
+                version_bytes[id(version)] = sizes[version.top_index]
+        activations = fed_bytes + sum(version_bytes.values())
+        workspace = max((self.layers[i].workspace_bytes(*per_layer[i], itemsize) for i in range(len(self.layers))
+                         if per_layer[i] is not None), default=0)
+        needs_grad = self._versions_needing_grad()
+        by_reader: dict[tuple[int, int], _BlobVersion] = {}
+        for version in self._all_versions:
+            for reader in version.readers:
+                by_reader[(reader.layer, reader.bottom)] = version
+        gradients, parameter_grads, backward_peak = 0, 0, 0
+        alive: dict[int, int] = {}
+        counted: set[int] = set()
+        for index in range(len(self.layers) - 1, -1, -1):
+            layer = self.layers[index]
+            if per_layer[index] is None:
+                continue
+            bottoms, _ = per_layer[index]
+            for j, shape in enumerate(bottoms):
+                version = by_reader[(index, j)]
+                if j in self._detached_bottoms[index] or id(version) not in needs_grad or id(version) in alive:
+                    continue
+                alive[id(version)] = count(shape) * itemsize
+                gradients += alive[id(version)]
+            for blob in layer.blobs:
+                if blob.requires_grad and id(blob) not in counted:
+                    counted.add(id(blob))
+                    parameter_grads += blob.numel() * blob.element_size()
+            backward_peak = max(backward_peak, gradients + parameter_grads)
+            for version in self._all_versions:
+                if version.producer_index == index:
+                    gradients -= alive.pop(id(version), 0)
+        training = max(activations + workspace, activations + backward_peak)
+        return MemoryEstimate(parameters, forward_peak, training)
+
+    def _versions_needing_grad(self) -> set[int]:
+        """The blob values a backward computes a gradient for (by ``id``): those that depend on a learnable
+        parameter through bottoms that are not detached."""
+        needing: set[int] = set()
+        by_reader = {(reader.layer, reader.bottom): version for version in self._all_versions
+                     for reader in version.readers}
+        for index, layer in enumerate(self.layers):
+            learns = any(blob.requires_grad for blob in layer.blobs)
+            reads = any(id(by_reader[(index, j)]) in needing for j in range(len(layer.spec.bottoms))
+                        if j not in self._detached_bottoms[index])
+            if learns or reads:
+                needing.update(id(v) for v in self._all_versions if v.producer_index == index)
+        return needing
+
     def forward(self, **feeds: torch.Tensor) -> dict[str, torch.Tensor]:
         missing = [name for name in self.fed_blobs if name not in feeds]
         unknown = [name for name in feeds if name not in self.fed_blobs]
@@ -418,11 +586,12 @@ class Net(nn.Module):
         for name, shape in self.fed_blobs.items():
             if tuple(feeds[name].shape) != shape:
                 raise NetError(None, f"net {self.name!r}: blob '{name}' is declared {list(shape)}, fed "
-                                     f"{list(feeds[name].shape)}")
+                                     f"{list(feeds[name].shape)} (net.reshape({name}=...) gives it another shape)")
         # Drop the previous pass's values first: holding them while this pass allocates its own would double
         # the peak memory (Caffe overwrites its blobs in place).
-        self.blobs, self.blob_history = {}, {}
-        blobs: dict[str, torch.Tensor] = dict(feeds)
+        self.blobs, self.blob_history = _Blobs(), {}
+        blobs = _Blobs(feeds)
+        release = {} if torch.is_grad_enabled() or self.keep_blobs or self.keep_history else self._released_after
         history: dict[str, list[torch.Tensor]] = {name: [value] for name, value in feeds.items()}
         for layer_index, layer in enumerate(self.layers):
             spec = layer.spec
@@ -458,6 +627,10 @@ class Net(nn.Module):
                 blobs[top] = value
                 if self.keep_history:
                     history.setdefault(top, []).append(value)
+            del bottoms, outputs
+            for name in release.get(layer_index, ()):
+                del blobs[name]
+                blobs.released.add(name)
         self.blobs = blobs
         self.blob_history = history if self.keep_history else {}
         return {name: blobs[name] for name in self.outputs}

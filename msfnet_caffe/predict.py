@@ -218,6 +218,12 @@ class DisparityMethod:
         raise NotImplementedError
 
 
+# What infer's and test's work on a pair's disparity takes per pixel at its peak (the colour map, the KITTI PNG,
+# the metrics), counted in the net's memory check: 80 bytes measured (VmHWM) for a 3000 x 4000 pair's PFM, KITTI
+# PNG and colour map, with a margin.
+OUTPUT_BYTES_PER_PIXEL = 96
+
+
 class NetMethod(DisparityMethod):
     """A deploy net with weights (:func:`~msfnet_caffe.inference.predictor_for`: CRL's deploy files as CRL's test
     script runs them, any other as :class:`~msfnet_caffe.inference.DisparityPredictor`); labelled by the
@@ -226,13 +232,14 @@ class NetMethod(DisparityMethod):
     name = "net"
 
     def __init__(self, model: str | os.PathLike, weights: str | os.PathLike | None, *,
-                 device: str | torch.device = "cpu"):
+                 device: str | torch.device = "cpu", max_pixels: int | None = None):
         from msfnet_caffe.inference import predictor_for
 
         if weights is None:
             raise UsageError(f"{model}: --weights is required with a model (a .caffemodel, e.g. a msfnet-caffe "
                              f"train snapshot)")
-        self.predictor = predictor_for(model, weights, device=device)
+        self.predictor = predictor_for(model, weights, device=device, max_pixels=max_pixels,
+                                       extra_bytes_per_pixel=OUTPUT_BYTES_PER_PIXEL)
         self.label = Path(model).stem
 
     def predict(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
@@ -254,11 +261,14 @@ class ClassicalMethod(DisparityMethod):
         return classical_disparity(self.name, left8, right8, max_disparity=self.max_disparity, bgr=True)
 
 
-# name -> factory(model, weights, device, classical_max_disparity)
+# name -> factory(model, weights, device, classical_max_disparity, max_pixels)
 METHODS: dict[str, Callable[..., DisparityMethod]] = {
-    "net": lambda model, weights, device, classical_max_disparity: NetMethod(model, weights, device=device),
-    "sgbm": lambda model, weights, device, classical_max_disparity: ClassicalMethod("sgbm", classical_max_disparity),
-    "bm": lambda model, weights, device, classical_max_disparity: ClassicalMethod("bm", classical_max_disparity),
+    "net": lambda model, weights, device, classical_max_disparity, max_pixels: NetMethod(model, weights, device=device,
+                                                                                          max_pixels=max_pixels),
+    "sgbm": lambda model, weights, device, classical_max_disparity, max_pixels: ClassicalMethod(
+        "sgbm", classical_max_disparity),
+    "bm": lambda model, weights, device, classical_max_disparity, max_pixels: ClassicalMethod(
+        "bm", classical_max_disparity),
 }
 
 
@@ -288,9 +298,10 @@ def parse_method_names(values: Sequence[str] | None, *, have_model: bool, have_w
 
 
 def make_methods(names: Iterable[str], *, model=None, weights=None, device: str | torch.device = "cpu",
-                 classical_max_disparity: int = 192) -> list[DisparityMethod]:
-    """The methods of :data:`METHODS` by name."""
-    return [METHODS[name](model, weights, device, classical_max_disparity) for name in names]
+                 classical_max_disparity: int = 192, max_pixels: int | None = None) -> list[DisparityMethod]:
+    """The methods of :data:`METHODS` by name (``max_pixels``: the net's, see
+    :class:`~msfnet_caffe.inference.DisparityPredictor`)."""
+    return [METHODS[name](model, weights, device, classical_max_disparity, max_pixels) for name in names]
 
 
 # --- infer ----------------------------------------------------------------------------------------------------

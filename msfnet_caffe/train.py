@@ -230,6 +230,19 @@ def _device_lines(device: torch.device, parallel: DataParallelGroup | None) -> N
                  "%d times it", parallel.world_size, parallel.backend, parallel.world_size)
 
 
+def _require_memory(model, device) -> None:
+    """Stops before the first iteration, in one line, when an iteration would not fit in the free memory: the
+    train net's forward + backward and a test net's forward (the train net's blobs are still held while it
+    tests), estimated from the shapes (:meth:`msfnet_caffe.net.Net.memory_estimate`). The parameters and the
+    solver's history are allocated by now, so they are no longer part of what is needed."""
+    from msfnet_caffe.memory import require_fits
+
+    need = model.net.memory_estimate().training
+    need += max((net.memory_estimate().forward for net in model.test_nets), default=0)
+    require_fits(need, f"an iteration of net '{model.net.name}' (forward + backward, and a test pass)",
+                 "lower the batch_size or the crop of the data layer, or train where more memory is free", device)
+
+
 def train(solver: str, *, weights: Sequence[str] = (), snapshot: str | None = None, gpu: str | None = None,
           sigint_effect: str = "stop", sighup_effect: str = "snapshot", sigterm_effect: str = "stop",
           signals: SignalHandler | None = None, progress: bool | None = None, quiet: bool = False,
@@ -277,6 +290,7 @@ def train(solver: str, *, weights: Sequence[str] = (), snapshot: str | None = No
             # However the run ends, its data workers end with it (an error included: a loader left open would
             # otherwise be joined at interpreter exit).
             cleanup.callback(model.close)
+            _require_memory(model, device)
             if rank == 0:  # the rank that writes snapshots
                 cleanup.enter_context(SnapshotPrefixLock(spec.snapshot_prefix))
                 remove_stale_temporaries(spec.snapshot_prefix)

@@ -60,6 +60,10 @@ def test_tiny_net_lines_and_totals(capsys, tiny):
         "    Parameters: 195  FLOPs: 49152",
         "Total parameters: 307",
         f"Total FLOPs: {27648 + 512 + 49152}",
+        # forward: data (1536 B) + conv's top (2048) + up's top (6144) and its im2col columns (64 pixels · 2 ·
+        # 3·4·4 values · 4 B = 24576), the ReLU in place: 34304 B; forward + backward the same (the columns
+        # are the peak there too); parameters 307 · 4 B.
+        "Memory (estimated from the shapes): parameters 1.2 KiB, forward 33.5 KiB, forward + backward 33.5 KiB",
     ]
 
 

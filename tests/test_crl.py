@@ -149,6 +149,7 @@ def test_matlab_round_takes_halves_away_from_zero():
 def test_the_script_matches_a_transcription_of_test_kitti_m(crl_files):
     model, weights = crl_files
     script = CRLScript(model, weights)
+    script.net.keep_blobs = True  # the feeds' blobs are inspected below
     left, right = kitti_like_pair()
     disparity = script.predict(left, right)
     assert disparity.shape == (75, 248) and disparity.dtype == np.float32

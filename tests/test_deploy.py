@@ -91,7 +91,7 @@ def test_end_to_end_through_the_deploy_command(tmp_path, pair, weights, capsys, 
     for name, image in zip(("img1.txt", "img2.txt"), pair):
         (run / "tmp" / name).write_text(image + "\n")
     monkeypatch.chdir(run)
-    net = Net(str(out / "deploy.prototxt"), "TEST")
+    net = Net(str(out / "deploy.prototxt"), "TEST", keep_blobs=True)  # its blobs are read below
     copy_from(net, weights)
     with torch.no_grad():
         net()
@@ -434,3 +434,18 @@ def test_weights_with_the_template_s_layer_names_and_shapes_load_and_run(tmp_pat
     assert main(["deploy", "--template", str(template), "--weights", str(wrong), "--script", "iresnet-rob", *pair,
                  "--out", str(out)]) == 1
     assert "cannot copy blob 0 of layer 'predict': shape mismatch" in capsys.readouterr().err
+
+
+def test_a_template_that_cannot_fit_in_the_free_memory_stops_before_the_work(tmp_path, pair, weights, capsys,
+                                                                            monkeypatch):
+    from msfnet_caffe import memory
+
+    monkeypatch.setattr(memory, "_mem_available", lambda: 2 ** 20)  # 1 MiB: less than DispNetC's blobs here
+    monkeypatch.setattr(memory, "_cgroup_room", lambda: None)
+    monkeypatch.delenv(memory.CHECK_ENV, raising=False)
+    out = tmp_path / "out"
+    assert main(["deploy", "--template", str(TEMPLATE_PATH), "--weights", weights, *pair, "--out", str(out)]) == 1
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert line.startswith(f"msfnet-caffe: error: the deploy net's forward at {WIDTH} x {HEIGHT} needs about "), line
+    assert line.endswith("is free (MemAvailable): run it on smaller images, or where more memory is free"), line
+    assert not out.exists() or not list(out.glob("*.pfm"))

@@ -268,7 +268,7 @@ def test_in_place_layers_change_no_value_or_gradient(grad):
 
 
 def test_in_place_writes_over_the_producers_tensor_but_never_a_feed():
-    net = Net(IN_PLACE_NET, "TEST", seed=3)
+    net = Net(IN_PLACE_NET, "TEST", seed=3, keep_blobs=True)
     data = torch.randn(2, 3, 6, 6)
     original = data.clone()
     seen = {}
@@ -288,7 +288,7 @@ def test_in_place_writes_over_the_producers_tensor_but_never_a_feed():
     assert not any(layer.overwrite_bottom for layer in net.layers)  # set only around the Net's own calls
     for option in ({"in_place": False}, {"keep_history": True}):
         seen.clear()
-        other = Net(IN_PLACE_NET, "TEST", seed=3, **option)
+        other = Net(IN_PLACE_NET, "TEST", seed=3, keep_blobs=True, **option)
         handle = other.layer("conv").register_forward_hook(remember("c"))
         with torch.no_grad():
             other(data=data)

@@ -52,6 +52,9 @@ def test_an_allocation_that_fails_in_a_layer_is_one_line(large_pair, tmp_path, a
     save(Net(WIDE, "TEST", seed=0), tmp_path / "w.caffemodel")
     result = subprocess.run(command, capture_output=True, text=True, timeout=300, preexec_fn=limited,
                             env={"MSFNET_CAFFE_MALLOC": allocator, "OMP_NUM_THREADS": "1",
+                                 # The failure in the layer is what is tested: the check before the work, which
+                                 # would stop a pair too large for the machine's free memory, is off.
+                                 "MSFNET_CAFFE_MEMORY_CHECK": "off",
                                  **{k: v for k, v in __import__("os").environ.items() if k != "MSFNET_CAFFE_MALLOC"}})
     assert result.returncode == 1, result.stderr[-3000:]
     assert "Traceback" not in result.stderr, result.stderr[-3000:]

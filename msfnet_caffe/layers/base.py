@@ -4,7 +4,9 @@ A layer is built from its :class:`LayerSpec` (the parsed LayerParameter) and the
 Caffe's fixed sequence (``Layer::SetUp``): check the number of bottoms and tops against the class's declared
 arity, let the layer create its learnable blobs for the bottom shapes (``layer_setup``, Caffe's LayerSetUp),
 and compute the top shapes (``top_shapes``, Caffe's Reshape). ``forward`` then maps bottom tensors to top
-tensors; gradients come from autograd (or from the custom operators' registered backward).
+tensors; gradients come from autograd (or from the custom operators' registered backward). A set-up layer takes
+new bottom shapes through :meth:`Layer.reshape` (``Net.reshape``, Caffe's ``Net::Reshape``), which runs only the
+shape rule and its checks.
 
 Subclasses declare, as class attributes:
 
@@ -21,8 +23,8 @@ Subclasses declare, as class attributes:
 
 Layers describe themselves to the tools: :meth:`Layer.flops` (forward FLOPs for the ``net`` command and the
 benchmarks; 0 by default, the element count of the tops for :class:`ElementwiseLayer`, Caffe's element-wise
-layers), :meth:`Layer.describe` (the parameter lines of a ``draw`` node) and :meth:`Layer.resize_tops` (how
-a definition's fed tops take new shapes, for any-size inference).
+layers), :meth:`Layer.describe` (the parameter lines of a ``draw`` node) and :meth:`Layer.as_input_layer` (how a
+file-reading data layer becomes an Input layer).
 
 Every check failure is a :class:`LayerError` that starts with the layer's ``file:line:column`` and names the
 layer and its type.
@@ -193,6 +195,14 @@ class Layer(nn.Module):
         self.check_arity()
         bottom_shapes = [tuple(int(d) for d in shape) for shape in bottom_shapes]
         self.layer_setup(bottom_shapes, generator)
+        return self.reshape(bottom_shapes)
+
+    def reshape(self, bottom_shapes: Sequence[Shape]) -> list[Shape]:
+        """Caffe's ``Layer::Reshape`` as ``Net::Reshape`` calls it on a set-up layer: the top shapes for these
+        bottom shapes, with every check of them, the learnable blobs kept. So that a reshaped net is checked as
+        a new one would be, every check that depends on the bottom shapes lives in :meth:`top_shapes` (Caffe's
+        Reshape), and :meth:`layer_setup` checks only the parameters and what its blobs were made for."""
+        bottom_shapes = [tuple(int(d) for d in shape) for shape in bottom_shapes]
         tops = [tuple(int(d) for d in shape) for shape in self.top_shapes(bottom_shapes)]
         if len(tops) != len(self.spec.tops):
             raise self.error(f"produces {len(tops)} tops but the prototxt names {len(self.spec.tops)}")
@@ -249,6 +259,16 @@ class Layer(nn.Module):
         losses, ...); :class:`ElementwiseLayer` counts the elements of the tops."""
         return 0
 
+    def top_bytes(self, bottom_shapes: Sequence[Shape], top_shapes: Sequence[Shape], itemsize: int) -> list[int]:
+        """The bytes each top's new tensor takes (:meth:`Net.memory_estimate`). Default: every top is a tensor of
+        its own, ``count(top) · itemsize``; a layer whose tops are views of its bottoms gives 0 for them."""
+        return [count(shape) * itemsize for shape in top_shapes]
+
+    def workspace_bytes(self, bottom_shapes: Sequence[Shape], top_shapes: Sequence[Shape], itemsize: int) -> int:
+        """The bytes the forward holds beside its bottoms and tops while it runs (a padded copy, indices); it is
+        let go of when the forward returns. Default: 0."""
+        return 0
+
     def close(self) -> None:
         """Releases what the layer keeps running between passes (a data layer's worker processes; its next pass
         starts them again). Most layers hold nothing, and this does nothing."""
@@ -263,13 +283,6 @@ class Layer(nn.Module):
         its image top at ``height`` × ``width`` instead, and the tops it no longer produces (labels). Default:
         None (not such a layer)."""
         return None
-
-    @classmethod
-    def resize_tops(cls, layer: Message, shapes: dict[str, tuple[int, ...]]) -> set[str]:
-        """Rewrites the parsed ``layer { ... }`` message of this type in place so that its tops named in
-        ``shapes`` get those shapes (Caffe's ``net.blobs[b].reshape(...)`` done on the definition); returns the
-        tops it resized. Default: none (only layers whose tops the caller feeds can be resized)."""
-        return set()
 
     # --- helpers for subclasses -----------------------------------------------------------------------------
 

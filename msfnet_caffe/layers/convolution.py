@@ -15,7 +15,7 @@ import torch.nn.functional as F
 
 from msfnet_caffe.ops import FEW_OUTPUTS_MAX, GEMM_COLUMNS_MAX, few_output_conv2d, im2col_conv2d
 
-from .base import Shape
+from .base import Shape, count
 from .base_conv import BaseConvolutionLayer
 from .registry import register_layer
 
@@ -69,6 +69,17 @@ class ConvolutionLayer(BaseConvolutionLayer):
         2-D, one group, not few outputs, and N x H_out x W_out <= GEMM_COLUMNS_MAX."""
         return (self.num_spatial == 2 and self.group == 1 and not self.few_outputs
                 and shape[0] * math.prod(self._output_dims(shape[2:])) <= GEMM_COLUMNS_MAX)
+
+    def workspace_bytes(self, bottom_shapes: Sequence[Shape], top_shapes: Sequence[Shape], itemsize: int) -> int:
+        """oneDNN's convolution (torch's CPU path) copies its input or its output into its blocked layout: the
+        larger of the two, as measured with the caching allocator on MSFNet's and DispNetC's layers; Caffe's
+        im2col + GEMM its columns (few output pixels); the few-output kernel nothing."""
+        bottom, top = bottom_shapes[0], top_shapes[0]
+        if self.few_outputs:
+            return 0
+        if self.takes_im2col_gemm(bottom):
+            return count(top[2:]) * bottom[0] * self.weight[0].numel() * itemsize
+        return max(count(bottom), count(top)) * itemsize
 
     def _convolve(self, x: torch.Tensor) -> torch.Tensor:
         if x.device.type == "cpu" and x.dtype in (torch.float32, torch.float64):

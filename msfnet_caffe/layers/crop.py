@@ -42,6 +42,7 @@ class CropLayer(Layer):
             raise self.error(f"crop axis {p.axis} out of range for the {num_axes}-D bottom 0 "
                              f"{shape_str(bottom_shapes[0])}", self.param_location("axis"))
         self.axis = p.axis % num_axes
+        self.num_axes = num_axes
         if len(p.offset) > 1 and self.axis + len(p.offset) != num_axes:
             raise self.error(f"number of offset values specified ({len(p.offset)}) must be equal to the number "
                              f"of dimensions following axis {self.axis} ({num_axes - self.axis})",
@@ -55,6 +56,9 @@ class CropLayer(Layer):
 
     def top_shapes(self, bottom_shapes: list[Shape]) -> list[Shape]:
         data, reference = bottom_shapes
+        if len(data) != self.num_axes:
+            raise self.error(f"bottom 0's number of axes may not change (set up for {self.num_axes}, got "
+                             f"{shape_str(data)})")
         if len(reference) < len(data):
             raise self.error(f"the reference bottom 1 {shape_str(reference)} has fewer axes than bottom 0 "
                              f"{shape_str(data)}")

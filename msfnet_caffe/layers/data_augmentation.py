@@ -99,7 +99,6 @@ class DataAugmentationLayer(Layer):
     def __init__(self, spec):
         super().__init__(spec)
         self._crop: tuple[int, int] | None = None
-        self._bottom: Shape = ()
 
     @property
     def crops(self) -> bool:
@@ -121,18 +120,9 @@ class DataAugmentationLayer(Layer):
                     raise self.error(f"random augmentation ({name}) is not supported: only the deploy path (crop "
                                      f"and mean subtraction) is; the fork would draw it {when}",
                                      p.location_of(name))
-        shape = bottom_shapes[0]
-        if len(shape) != 4:
-            raise self.error(f"takes a 4-D bottom (N, C, H, W), got {shape_str(shape)}")
-        num, channels, height, width = shape
-        self._bottom = shape
-        if self.crops:
-            if p.crop_width > width or p.crop_height > height:
-                raise self.error(f"crop {p.crop_height} x {p.crop_width} (height x width) is larger than the bottom "
-                                 f"{shape_str(shape)}", self.param_location("crop_width"))
-            self._crop = (p.crop_height, p.crop_width)
-        else:
-            self._crop = None
+        self._crop = (p.crop_height, p.crop_width) if self.crops else None
+        self._check_bottom(bottom_shapes[0])
+        num, channels, height, width = bottom_shapes[0]
         out_h, out_w = self._crop or (height, width)
         if p.recompute_mean == 0 and len(p.mean) not in (0, 3):
             log.warning("layer %s: mean has %d values; the fork subtracts it only with 3", self.spec.name,
@@ -145,9 +135,22 @@ class DataAugmentationLayer(Layer):
         for blob in self.blobs:
             blob.requires_grad_(False)
 
+    def _check_bottom(self, shape: Shape) -> None:
+        if len(shape) != 4:
+            raise self.error(f"takes a 4-D bottom (N, C, H, W), got {shape_str(shape)}")
+        if self._crop is not None and (self._crop[0] > shape[2] or self._crop[1] > shape[3]):
+            raise self.error(f"crop {self._crop[0]} x {self._crop[1]} (height x width) is larger than the bottom "
+                             f"{shape_str(shape)}", self.param_location("crop_width"))
+
     def top_shapes(self, bottom_shapes: list[Shape]) -> list[Shape]:
+        self._check_bottom(bottom_shapes[0])
         num, channels, height, width = bottom_shapes[0]
         out_h, out_w = self._crop or (height, width)
+        if len(self.blobs) > 1 and tuple(self.blobs[1].shape[1:]) != (channels, out_h, out_w):
+            # The recomputed mean is a blob of the set-up size: another size would need another blob.
+            raise self.error(f"with recompute_mean the mean blob is {shape_str(tuple(self.blobs[1].shape))}, made for "
+                             f"the bottom it was set up with; {shape_str(bottom_shapes[0])} does not match it",
+                             self.param_location("recompute_mean"))
         return [(num, channels, out_h, out_w)]
 
     # --- forward ---------------------------------------------------------------------------------------------

@@ -13,7 +13,7 @@ import torch.nn.functional as F
 
 from msfnet_caffe.ops import GEMM_COLUMNS_MAX, im2col_conv_transpose2d
 
-from .base import Shape
+from .base import Shape, count
 from .base_conv import BaseConvolutionLayer
 from .registry import register_layer
 
@@ -59,6 +59,14 @@ class DeconvolutionLayer(BaseConvolutionLayer):
         2-D, one group, and N x H_in x W_in <= GEMM_COLUMNS_MAX."""
         return (self.num_spatial == 2 and self.group == 1
                 and shape[0] * math.prod(shape[2:]) <= GEMM_COLUMNS_MAX)
+
+    def workspace_bytes(self, bottom_shapes: Sequence[Shape], top_shapes: Sequence[Shape], itemsize: int) -> int:
+        """As Convolution's: oneDNN's copy of the input or the output in its layout, the larger; Caffe's im2col
+        path its columns."""
+        bottom, top = bottom_shapes[0], top_shapes[0]
+        if self.takes_im2col_gemm(bottom):
+            return count(bottom[2:]) * bottom[0] * self.weight[0].numel() * itemsize
+        return max(count(bottom), count(top)) * itemsize
 
     def _convolve(self, x: torch.Tensor) -> torch.Tensor:
         if x.device.type == "cpu" and x.dtype in (torch.float32, torch.float64) and self.takes_im2col_gemm(x.shape):

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import torch
 
-from msfnet_caffe.proto import Message
 from msfnet_caffe.proto.caffe_layers import INPUT_PARAMETER
 
 from .base import Layer, Shape, shape_str
@@ -31,26 +30,6 @@ class InputLayer(Layer):
     min_tops = 1
     feeds_tops = True
     draw_colour = "#99ccff"
-
-    @classmethod
-    def resize_tops(cls, layer: Message, shapes: dict[str, tuple[int, ...]]) -> set[str]:
-        """Replaces the dims of the ``shape`` of every top named in ``shapes``; the layer must declare one
-        ``shape`` per top (a ValueError otherwise)."""
-        tops = layer.get_all("top")
-        if not any(top in shapes for top in tops):
-            return set()
-        declared = layer.get(cls.param_field).get_all("shape") if layer.has(cls.param_field) else []
-        if len(declared) != len(tops):
-            raise ValueError(f"{layer.location}: Input layer {layer.get('name')!r} must declare one shape per top "
-                             f"to be resized")
-        resized = set()
-        for top, shape in zip(tops, declared):
-            if top in shapes:
-                shape.fields = [f for f in shape.fields if f.name != "dim"]
-                for dim in shapes[top]:
-                    shape.add("dim", int(dim))
-                resized.add(top)
-        return resized
 
     def layer_setup(self, bottom_shapes: list[Shape], generator: torch.Generator | None) -> None:
         shapes = self.params.shape

@@ -103,10 +103,10 @@ class PFMWriterLayer(Layer):
         if not p.file and not p.folder:
             raise self.error("writer_param needs folder (or file): with neither the fork writes to '/'",
                              self.param_location("folder"))
-        if len(bottom_shapes[0]) != 4:
-            raise self.error(f"takes a 4-D bottom (N, C, H, W), got {shape_str(bottom_shapes[0])}")
 
     def top_shapes(self, bottom_shapes: list[Shape]) -> list[Shape]:
+        if len(bottom_shapes[0]) != 4:
+            raise self.error(f"takes a 4-D bottom (N, C, H, W), got {shape_str(bottom_shapes[0])}")
         return []
 
     def forward(self, x: torch.Tensor) -> tuple[()]:

@@ -2,11 +2,14 @@
 they divide by zero (see :class:`PowerLayer`)."""
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import torch
 
 from msfnet_caffe.proto.caffe_layers import POWER_PARAMETER
 
+from .base import Shape, count
 from .neuron import NeuronLayer
 from .registry import register_layer
 
@@ -84,6 +87,13 @@ class PowerLayer(NeuronLayer):
     type_name = "Power"
     param_field = "power_param"
     param_schema = POWER_PARAMETER
+
+    def workspace_bytes(self, bottom_shapes: Sequence[Shape], top_shapes: Sequence[Shape], itemsize: int) -> int:
+        # Two or three of scale, shift and power are two or three operations: one intermediate is alive while
+        # the next is made.
+        p = self.params
+        steps = (p.scale != 1) + (p.shift != 0) + (p.power != 1)
+        return count(top_shapes[0]) * itemsize if steps >= 2 else 0
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor]:
         p = self.params
