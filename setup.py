@@ -41,6 +41,6 @@ setup(
         )
     ],
     cmdclass={"build_ext": BuildExtension.with_options(use_ninja=True)},
-    entry_points={"console_scripts": ["msfnet-caffe = msfnet_caffe.cli:main"]},
+    entry_points={"console_scripts": ["msfnet-caffe = msfnet_caffe.cli.command_line:main"]},
     zip_safe=False,
 )

@@ -7,7 +7,7 @@ whichever checkout of this project is first on ``PYTHONPATH``, for ``compare_che
 
 It uses only what every checkout since the Net has (``models.render``, ``Net``), so it runs in trees older than
 itself. ``--malloc`` (default ``cache``, the command line's caching CPU allocator) is set through
-``msfnet_caffe.allocator.set_allocator`` where the tree has it; trees without it (before commit a8cafcf, e.g.
+``msfnet_caffe.runtime.allocator.set_allocator`` where the tree has it; trees without it (before commit a8cafcf, e.g.
 acef9f7, the tree before issue 14's speed work) run with glibc's defaults, as their benchmarks did. Prints the
 machine, then the min and median of ``--repeats`` forwards after one warm-up, under ``torch.no_grad`` (wall
 clock, or this process's CPU time with ``--cpu-time``, for a shared machine with ``--threads 1``).
@@ -33,7 +33,7 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     try:
-        from msfnet_caffe.allocator import set_allocator
+        from msfnet_caffe.runtime.allocator import set_allocator
     except ImportError:  # an older tree: glibc's defaults, as its benchmarks ran
         allocator = "glibc defaults (this tree has no set_allocator)"
     else:
@@ -43,7 +43,7 @@ def main() -> None:
     from msfnet_caffe.net import Net
 
     try:
-        from msfnet_caffe.timing import describe_machine
+        from msfnet_caffe.cli.timing import describe_machine
         print(describe_machine().describe(), flush=True)
     except ImportError:
         pass

@@ -123,7 +123,7 @@ def main() -> None:
     import cv2
     import torch
 
-    from msfnet_caffe.timing import describe_machine
+    from msfnet_caffe.cli.timing import describe_machine
 
     machine = describe_machine()
     print(f"torch {torch.__version__}, OpenCV {cv2.__version__}; {machine.describe()}")

@@ -4,7 +4,7 @@ overhead, the roofline floor, the speed levers of issue 14 each against the old 
 
 Runs, in one process and so under the same conditions (prototxt/msfnet_train.prototxt's layers at
 --batch x 3 x --height x --width, default the paper's crop 1 x 3 x 384 x 768), after
-the allocator the command line sets (msfnet_caffe.allocator.cache_large_blocks(); ``--malloc mallopt``:
+the allocator the command line sets (msfnet_caffe.runtime.allocator.cache_large_blocks(); ``--malloc mallopt``:
 keep_freed_memory() instead, ``--malloc default``: torch's and glibc's defaults):
 
 1. ``Net`` forward (deploy: no losses, under ``torch.no_grad``) and forward + backward (training net: the
@@ -23,7 +23,7 @@ keep_freed_memory() instead, ``--malloc default``: torch's and glibc's defaults)
    (correlation1d, correlation1d_backward, disparity_warp, disparity_warp_backward) as a share of the wall
    time of the pass (goal: under 5 %).
 4. The floor: per layer, the roofline time max(FLOPs / matmul rate, bytes moved / copy bandwidth), both rates
-   measured at the start of this run (msfnet_caffe.timing.measure_matmul, measure_copy); FLOPs are the layer's
+   measured at the start of this run (msfnet_caffe.cli.timing.measure_matmul, measure_copy); FLOPs are the layer's
    own ``flops()`` (the ``net`` command's), bytes moved = float32 bottoms read + tops written + parameters read.
    Each layer type's forward time (one deploy pass, a timer around every layer) against its floor, and the
    whole deploy forward's time / the net's floor.
@@ -73,13 +73,13 @@ import torch
 import torch.nn.functional as F
 
 from msfnet_caffe import models
-from msfnet_caffe.allocator import large_blocks_are_mapped, set_allocator
-from msfnet_caffe.cli import layer_flops
+from msfnet_caffe.runtime.allocator import large_blocks_are_mapped, set_allocator
+from msfnet_caffe.cli.command_line import layer_flops
 from msfnet_caffe.layers.base import count
 from msfnet_caffe.layers.base_conv import BaseConvolutionLayer
 from msfnet_caffe.layers.relu import ReLULayer
 from msfnet_caffe.net import Net
-from msfnet_caffe.timing import describe_machine, measure_copy, random_feeds
+from msfnet_caffe.cli.timing import describe_machine, measure_copy, random_feeds
 
 OPERATORS = ("msfnet_caffe::correlation1d", "msfnet_caffe::correlation1d_backward",
              "msfnet_caffe::disparity_warp", "msfnet_caffe::disparity_warp_backward")

@@ -8,7 +8,7 @@ Runs, in one process and so under the same conditions:
    forward + backward through autograd), the pure-PyTorch reference and a
    plain-torch shift-and-multiply baseline (both forward + backward through
    autograd), with GFLOP/s and % of the matmul rate.
-2. float32 matmul GFLOP/s: the machine's practical compute peak (msfnet_caffe.timing's
+2. float32 matmul GFLOP/s: the machine's practical compute peak (msfnet_caffe.cli.timing's
    measure_matmul, the same figure every benchmark's header gives with the CPU model and ISA).
 3. The disparity warp (float32, N=2, C=32, H=384, W=768): the C++ kernel,
    the reference and torch.nn.functional.grid_sample doing the same warp
@@ -43,7 +43,7 @@ import torch
 import torch.nn.functional as F
 
 import msfnet_caffe.ops as ops
-from msfnet_caffe.timing import MatmulRate, describe_machine, measure_copy
+from msfnet_caffe.cli.timing import MatmulRate, describe_machine, measure_copy
 
 MS = 1e3
 
@@ -118,7 +118,7 @@ class Table:
 # --------------------------------------------------------------------------- matmul peak
 
 def matmul_result(rate: MatmulRate) -> dict:
-    """The shared helper's matmul measurement (msfnet_caffe.timing, also in the header) as this script's dict."""
+    """The shared helper's matmul measurement (msfnet_caffe.cli.timing, also in the header) as this script's dict."""
     return {"min_s": rate.min_s, "median_s": rate.median_s, "times_s": list(rate.times_s), "n": rate.n,
             "flops": rate.flops, "gflops": rate.gflops}
 
@@ -126,7 +126,7 @@ def matmul_result(rate: MatmulRate) -> dict:
 # --------------------------------------------------------------------------- copy bandwidth
 
 def bench_copy(repeats: int, mbytes: int = 256) -> dict:
-    """The shared helper's copy bandwidth (msfnet_caffe.timing.measure_copy) as this script's dict."""
+    """The shared helper's copy bandwidth (msfnet_caffe.cli.timing.measure_copy) as this script's dict."""
     rate = measure_copy(repeats, mbytes)
     return {"min_s": rate.min_s, "median_s": rate.median_s, "times_s": list(rate.times_s), "mbytes": mbytes,
             "bytes_moved": rate.bytes_moved, "gbytes_per_s": rate.gbytes_per_s}

@@ -4,11 +4,11 @@ prototxt/msfnet_train.prototxt's layers with Input layers fed fixed random data,
 
     python benchmarks/bench_train.py [--height 128 --width 256] [--iterations 5] [--update both|fused|reference]
 
-Prints the machine (CPU model, instruction set, float32 matmul rate: msfnet_caffe.timing.describe_machine), then
+Prints the machine (CPU model, instruction set, float32 matmul rate: msfnet_caffe.cli.timing.describe_machine), then
 the min and median seconds per iteration after one warm-up iteration, and the process's peak resident set size
 (VmHWM). Defaults: 128 x 256 (the demo's crop when issue 14 was filed); ``--height 384 --width 768`` is the
-paper's setting. The allocator is set as ``msfnet-caffe train`` sets it (:func:`msfnet_caffe.allocator.cli_tuning`:
-the caching CPU allocator; ``MSFNET_CAFFE_MALLOC=mallopt`` takes glibc's mallopt thresholds instead,
+paper's setting. The allocator is set as ``msfnet-caffe train`` sets it
+(:func:`msfnet_caffe.runtime.allocator.cli_tuning`: the caching CPU allocator; ``MSFNET_CAFFE_MALLOC=mallopt`` takes glibc's mallopt thresholds instead,
 ``MSFNET_CAFFE_MALLOC=default`` neither).
 
 ``--update`` picks the solver's update path (Solver's ``fused_update``): ``fused`` (the C++ kernel, the
@@ -28,9 +28,9 @@ from pathlib import Path
 import torch
 
 from msfnet_caffe import models
-from msfnet_caffe.allocator import cli_tuning
+from msfnet_caffe.runtime.allocator import cli_tuning
 from msfnet_caffe.solver import Solver, read_solver_parameter
-from msfnet_caffe.timing import describe_machine
+from msfnet_caffe.cli.timing import describe_machine
 
 SOLVER = """net: "{net}"
 type: "Adam"

@@ -13,7 +13,7 @@ parameter is finite (``stop_on_nonfinite``, run once per training iteration), re
 and at the end one snapshot (the three files written as one group, with their SHA-256 digests) against the
 digests alone over the same bytes.
 
-Prints the machine line (msfnet_caffe.timing.describe_machine), the load average before and after, the min and
+Prints the machine line (msfnet_caffe.cli.timing.describe_machine), the load average before and after, the min and
 median seconds of each path and the ratio of the medians; the bytes the fused pass must move (weight, gradient
 and history blobs, each read and written once) and the floor they give at the copy bandwidth measured in the
 same run. Never asserts, always exits 0.
@@ -33,7 +33,7 @@ import torch
 
 from msfnet_caffe import models
 from msfnet_caffe.solver import UPDATE_RULES, Solver, read_solver_parameter
-from msfnet_caffe.timing import describe_machine, measure_copy
+from msfnet_caffe.cli.timing import describe_machine, measure_copy
 
 RULE_SETTINGS = {
     "SGD": "momentum: 0.9",

@@ -24,7 +24,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from msfnet_caffe.timing import describe_machine
+from msfnet_caffe.cli.timing import describe_machine
 
 DEFAULT_PATTERN = r"(\d+(?:\.\d+)?) s per iteration"
 

@@ -33,7 +33,7 @@ from msfnet_caffe.inference import DisparityPredictor
 from msfnet_caffe.net_io import save
 from msfnet_caffe.ops import correlation1d, disparity_warp
 from msfnet_caffe.solver import Solver, read_solver_parameter
-from msfnet_caffe.timing import describe_machine
+from msfnet_caffe.cli.timing import describe_machine
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_train import SOLVER  # noqa: E402 - the same solver as the training benchmark

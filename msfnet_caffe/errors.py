@@ -5,7 +5,7 @@ Every error the project raises about what it was given (a file, a prototxt, an o
 a :class:`MsfnetCaffeError`; ``msfnet-caffe`` prints exactly these (and an OS error about a named file) as one
 ``msfnet-caffe: error: ...`` line, and lets anything else show its traceback. Most members are also
 ``ValueError`` s (they were before the family existed, and callers catch ValueError); :class:`MissingFileError`
-is also a ``FileNotFoundError``; :class:`~msfnet_caffe.workers.WorkerError` a ``RuntimeError``.
+is also a ``FileNotFoundError``; :class:`~msfnet_caffe.runtime.workers.WorkerError` a ``RuntimeError``.
 
 - :class:`LocatedError`: an error at a place in a text file, ``location`` (a
   :class:`~msfnet_caffe.proto.Location`, whose ``str`` is ``file:line:column``; None when not from text) and
@@ -18,7 +18,7 @@ is also a ``FileNotFoundError``; :class:`~msfnet_caffe.workers.WorkerError` a ``
 - :class:`OutOfMemoryError`: an allocation failed during the work (whichever allocator made it); the message
   says where and how much (:func:`allocation_failure` recognises one).
 
-This module imports only the standard library (:mod:`msfnet_caffe.workers` builds on it).
+This module imports only the standard library (:mod:`msfnet_caffe.runtime.workers` builds on it).
 """
 from __future__ import annotations
 

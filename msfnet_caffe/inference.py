@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from msfnet_caffe.errors import OutOfMemoryError, UsageError, require_file
-from msfnet_caffe.memory import available_bytes, check_enabled, gib, mapped_bytes
+from msfnet_caffe.runtime.memory import available_bytes, check_enabled, gib, mapped_bytes
 from msfnet_caffe.net import Net, NetError
 from msfnet_caffe.net_io import copy_from
 from msfnet_caffe.proto import parse_file
@@ -78,10 +78,10 @@ class DisparityPredictor:
         # A pair of more pixels runs resized to at most this many (see predict); None: every pair at its size.
         self.max_pixels = max_pixels
         # Compare each new size's memory estimate with the free memory before running it (see net_for); None:
-        # as MSFNET_CAFFE_MEMORY_CHECK says (msfnet_caffe.memory.check_enabled).
+        # as MSFNET_CAFFE_MEMORY_CHECK says (msfnet_caffe.runtime.memory.check_enabled).
         self.check_memory = check_enabled() if check_memory is None else check_memory
         # What the caller needs per pixel of a pair after its forward, while the net's memory is still mapped
-        # (infer's files: msfnet_caffe.predict.NetMethod), counted in the check.
+        # (infer's files: msfnet_caffe.cli.predict.NetMethod), counted in the check.
         self.extra_bytes_per_pixel = extra_bytes_per_pixel
         # The size the last pair ran at when it was resized for max_pixels (None: at its own size).
         self.last_run_size: tuple[int, int] | None = None
@@ -120,8 +120,8 @@ class DisparityPredictor:
     def pair_bytes(self, height: int, width: int, run: tuple[int, int] | None = None) -> int:
         """What predicting a pair of ``height`` x ``width`` takes from the machine beside the images already read,
         run at ``run`` (default :meth:`run_size`): the forward's estimate there, padded (:meth:`forward_bytes`), as
-        the allocator maps it (:func:`msfnet_caffe.memory.mapped_bytes`), the float32 copies of the pair it makes
-        on the way (the resized pair, the padded one) and the caller's ``extra_bytes_per_pixel``."""
+        the allocator maps it (:func:`msfnet_caffe.runtime.memory.mapped_bytes`), the float32 copies of the pair it
+        makes on the way (the resized pair, the padded one) and the caller's ``extra_bytes_per_pixel``."""
         run = self.run_size(height, width) if run is None else run
         padded = padded_size(*run)
         copies = 2 * 3 * 4 * ((run[0] * run[1] if run != (height, width) else 0) + padded[0] * padded[1])

@@ -99,7 +99,7 @@ SYNTHETIC = DataSource(
     {"dataset": EnumValue("SYNTHETIC"), "root": "data/synthetic", "split": EnumValue("TRAIN"), "num_workers": 2},
     (128, 128),  # small enough for a few minutes of CPU training (the smallest MSFNet's 1/64 level allows)
     {"dataset": EnumValue("SYNTHETIC"), "root": "data/synthetic", "split": EnumValue("TEST"), "num_workers": 1},
-    (128, 256))  # the demo's synthetic frames (msfnet_caffe.demo.DATA_ARGUMENTS), whole
+    (128, 256))  # the demo's synthetic frames (msfnet_caffe.cli.demo.DATA_ARGUMENTS), whole
 DATA_SOURCES = {source.name: source for source in (SCENEFLOW, KITTI, SYNTHETIC)}
 
 IMAGE_SCALE = 1.0 / 255.0

@@ -46,7 +46,7 @@ from msfnet_caffe.layers import registry
 from msfnet_caffe.layers.base import Layer, LayerError, Shape, count, shape_str
 from msfnet_caffe.proto.caffe import BLOB_SHAPE, NET_STATE, DimCheckMode, Phase
 from msfnet_caffe.errors import LocatedError, OutOfMemoryError, allocation_failure
-from msfnet_caffe.memory import MemoryEstimate
+from msfnet_caffe.runtime.memory import MemoryEstimate
 from msfnet_caffe.proto import Kind, Location, Message, MessageSchema, Params, field, parse_path_or_text
 from msfnet_caffe.proto.caffe_layers import V1_LAYER_PARAMETER
 from msfnet_caffe.proto.upgrade import upgrade_net
@@ -490,7 +490,7 @@ class Net(nn.Module):
     def memory_estimate(self, **input_shapes: Iterable[int]) -> MemoryEstimate:
         """The bytes a forward without gradients and a forward + backward need at the current fed shapes, or at
         ``input_shapes`` (as :meth:`reshape` takes them; the net is not changed), from the shapes alone
-        (:mod:`msfnet_caffe.memory`). The forward follows this net's own plan: the blobs alive at once as
+        (:mod:`msfnet_caffe.runtime.memory`). The forward follows this net's own plan: the blobs alive at once as
         :meth:`forward` lets go of them, in-place layers writing over their bottom, plus the running layer's
         workspace (:meth:`Layer.workspace_bytes`); the forward + backward keeps every blob and adds the
         gradients alive at once, walking the layers backwards, and the parameters' gradients."""

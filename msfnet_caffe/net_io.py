@@ -2,7 +2,7 @@
 ``Net::ToProto`` + ``WriteProtoToBinaryFile``.
 
 :func:`copy_from` loads a ``.caffemodel`` (a path, bytes or an already read
-:class:`~msfnet_caffe.caffemodel.CaffeModel`) into a net, matching layers by name exactly as Caffe does:
+:class:`~msfnet_caffe.files.caffemodel.CaffeModel`) into a net, matching layers by name exactly as Caffe does:
 
 - a layer of the file that the net lacks is ignored (Caffe: ``Ignoring source layer ...``);
 - a file layer goes to the *first* net layer of its name, as Caffe searches. Only layers without a name
@@ -13,7 +13,7 @@
 - for a matched layer the number of blobs must be equal and every blob's shape must be the net's shape
   (Caffe's ``Blob::ShapeEquals``: a blob stored with the legacy num/channels/height/width is accepted when the
   net's shape, left-padded with 1s to four axes, equals it, e.g. ``(1, 1, 1, N)`` for ``(N,)``); otherwise a
-  :class:`~msfnet_caffe.caffemodel.CaffeWeightsError` (a ValueError) names the layer, the blob index, the net's
+  :class:`~msfnet_caffe.files.caffemodel.CaffeWeightsError` (a ValueError) names the layer, the blob index, the net's
   shape and the file's shape, and nothing of the net is changed (all checks run before any copy);
 - a layer with its own copy rule (a ``custom_copy(source, file_layer)`` method returning the function that
   copies, the fork's ``CustomCopyBlobs``: DataAugmentation's mean blobs) checks the file's blobs itself
@@ -25,7 +25,7 @@
 Values are converted to the parameter's dtype (the file's float32 ``data`` or float64 ``double_data``).
 
 :func:`save` writes every layer of the net, in net order, with its name, type, bottoms, tops, phase and blobs
-(float32 ``data`` with a ``shape``), atomically through :func:`~msfnet_caffe.caffemodel.write_caffemodel`.
+(float32 ``data`` with a ``shape``), atomically through :func:`~msfnet_caffe.files.caffemodel.write_caffemodel`.
 Caffe's ``Net::CopyTrainedLayersFrom`` (and pycaffe's ``caffe.Net(proto, weights, phase)``) reads only
 those fields, so it loads the file. Unlike Caffe's own ``ToProto`` the layers' other fields
 (``convolution_param`` ...) are not written, and Caffe's automatically inserted Split layers do not exist here.
@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from msfnet_caffe.caffemodel import (
+from msfnet_caffe.files.caffemodel import (
     CaffeLayer,
     CaffeModel,
     CaffeWeightsError,

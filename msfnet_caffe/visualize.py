@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 import torch
 
-from msfnet_caffe.atomic import write_atomically
+from msfnet_caffe.files.atomic import write_atomically
 from msfnet_caffe.metrics import as_disparity_batch, valid_ground_truth
 
 __all__ = [

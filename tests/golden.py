@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from msfnet_caffe.caffemodel import read_caffemodel
+from msfnet_caffe.files.caffemodel import read_caffemodel
 from msfnet_caffe.proto import Message, parse_file
 
 CASES = Path(__file__).parent / "data" / "caffe-reference" / "cases"

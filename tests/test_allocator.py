@@ -1,5 +1,5 @@
-"""msfnet_caffe.allocator: the caching CPU allocator and glibc's mmap / trim thresholds, set by the command line,
-not by imports."""
+"""msfnet_caffe.runtime.allocator: the caching CPU allocator and glibc's mmap / trim thresholds, set by the command
+line, not by imports."""
 from __future__ import annotations
 
 import json
@@ -11,7 +11,7 @@ import sys
 import pytest
 from golden import CASES
 
-from msfnet_caffe import allocator
+from msfnet_caffe.runtime import allocator
 from msfnet_caffe.errors import UsageError
 
 glibc = pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's mallopt")
@@ -21,10 +21,10 @@ glibc = pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's ma
 # default) or now comes from the heap (keep_freed_memory applied).
 CHILD = """
 import json, sys
-import msfnet_caffe, msfnet_caffe.cli, msfnet_caffe.net, msfnet_caffe.ops, msfnet_caffe.timing
-from msfnet_caffe.allocator import caching_allocator_stats, large_blocks_are_mapped
+import msfnet_caffe, msfnet_caffe.cli.command_line, msfnet_caffe.net, msfnet_caffe.ops, msfnet_caffe.cli.timing
+from msfnet_caffe.runtime.allocator import caching_allocator_stats, large_blocks_are_mapped
 if len(sys.argv) > 1:
-    status = msfnet_caffe.cli.main(sys.argv[1:])
+    status = msfnet_caffe.cli.command_line.main(sys.argv[1:])
     assert status == 0, status
 print(json.dumps({"cache": caching_allocator_stats().installed, "mapped": large_blocks_are_mapped()}))
 """
@@ -43,7 +43,7 @@ NET = ("net", "--model", str(CASES / "conv_k3s1p1" / "net.prototxt"))
 
 @glibc
 def test_keep_freed_memory_applies_both_settings_in_a_fresh_process():
-    code = ("import json; from msfnet_caffe.allocator import keep_freed_memory, large_blocks_are_mapped as m\n"
+    code = ("import json; from msfnet_caffe.runtime.allocator import keep_freed_memory, large_blocks_are_mapped as m\n"
             "before = m(); t = keep_freed_memory()\n"
             "print(json.dumps({'before': before, 'after': m(), 'applied': t.applied, 'settings': t.settings}))")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
@@ -79,7 +79,8 @@ def test_an_unknown_choice_is_a_usage_error():
 TRAINING = """
 import json, sys, torch
 import msfnet_caffe.ops
-from msfnet_caffe import allocator, models
+from msfnet_caffe import models
+from msfnet_caffe.runtime import allocator
 from msfnet_caffe.solver import Solver
 from pathlib import Path
 folder = Path(sys.argv[1])

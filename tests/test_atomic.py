@@ -1,4 +1,4 @@
-"""Files that appear whole or not at all (msfnet_caffe.atomic): a group of files is renamed into place only
+"""Files that appear whole or not at all (msfnet_caffe.files.atomic): a group of files is renamed into place only
 once every one is written, the one marked last after the others; a failed write leaves none of the group."""
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import os
 
 import pytest
 
-from msfnet_caffe.atomic import FileGroup, file_record, temporary_files
+from msfnet_caffe.files.atomic import FileGroup, file_record, temporary_files
 
 
 def test_a_group_appears_once_all_its_files_are_written_the_last_one_last(tmp_path, monkeypatch):

@@ -8,7 +8,7 @@ import logging
 import pytest
 
 import msfnet_caffe.layers  # noqa: F401  (registers the layer types)
-from msfnet_caffe import caffemodel
+from msfnet_caffe.files import caffemodel
 from msfnet_caffe.layers.base import LayerError
 from msfnet_caffe.layers.registry import layer_parameter_schema, registered_types
 from msfnet_caffe.net import Net

@@ -16,9 +16,9 @@ import numpy as np
 import pytest
 import torch
 
-import msfnet_caffe.atomic
-from msfnet_caffe import caffemodel as cm
-from msfnet_caffe.caffemodel import (
+import msfnet_caffe.files.atomic
+from msfnet_caffe.files import caffemodel as cm
+from msfnet_caffe.files.caffemodel import (
     CaffeLayer,
     CaffeModelFormatError,
     CaffeWeightsError,
@@ -36,7 +36,7 @@ from msfnet_caffe.caffemodel import (
 )
 from msfnet_caffe.net_io import copy_from
 from msfnet_caffe.proto.caffe import Phase
-from msfnet_caffe.protobuf_wire import Reader
+from msfnet_caffe.files.protobuf_wire import Reader
 
 REF = Path(__file__).parent / "data" / "caffe-reference"
 CASES = REF / "cases"
@@ -695,7 +695,7 @@ def _record_temp_files(monkeypatch):
         made.append(name)
         return fd, name
 
-    monkeypatch.setattr(msfnet_caffe.atomic.tempfile, "mkstemp", mkstemp)
+    monkeypatch.setattr(msfnet_caffe.files.atomic.tempfile, "mkstemp", mkstemp)
     return made
 
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 from golden import CASES
 
-from msfnet_caffe.cli import main
+from msfnet_caffe.cli.command_line import main
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -163,10 +163,10 @@ def test_project_errors_print_one_line_and_bugs_a_traceback(capsys, monkeypatch,
 
 
 def test_every_project_error_is_one_family():
-    from msfnet_caffe.caffemodel import CaffeModelFormatError, CaffeWeightsError
+    from msfnet_caffe.files.caffemodel import CaffeModelFormatError, CaffeWeightsError
     from msfnet_caffe.data.formats import DataError
-    from msfnet_caffe.device import DeviceError
-    from msfnet_caffe.draw import DrawError
+    from msfnet_caffe.runtime.device import DeviceError
+    from msfnet_caffe.cli.draw import DrawError
     from msfnet_caffe.errors import LocatedError, MsfnetCaffeError, UsageError
     from msfnet_caffe.layers.base import LayerError
     from msfnet_caffe.layers.fillers import FillerError
@@ -175,7 +175,7 @@ def test_every_project_error_is_one_family():
     from msfnet_caffe.proto import PrototxtSyntaxError, SchemaError
     from msfnet_caffe.solver import DistributedError, SolverError
     from msfnet_caffe.solver.resume_state import ResumeStateError
-    from msfnet_caffe.workers import WorkerError
+    from msfnet_caffe.runtime.workers import WorkerError
 
     for error in (PrototxtSyntaxError, SchemaError, LayerError, FillerError, NetError):
         assert issubclass(error, LocatedError) and issubclass(error, ValueError), error
@@ -189,7 +189,7 @@ def test_every_project_error_is_one_family():
 
 
 def test_unexpected_exception_shows_its_traceback(tmp_path):
-    script = ("import sys\nfrom msfnet_caffe import cli\n"
+    script = ("import sys\nfrom msfnet_caffe.cli import command_line as cli\n"
               "def boom(args, out):\n    raise KeyError('internal bug')\n"
               "cli._cmd_kitti_split = boom\n"
               "sys.exit(cli.main(['kitti-split', '--out-dir', sys.argv[1]]))\n")
@@ -200,19 +200,11 @@ def test_unexpected_exception_shows_its_traceback(tmp_path):
 
 
 def test_data_tools_are_commands(capsys, tmp_path):
-    from msfnet_caffe.data.__main__ import main as data_main
-
     code, out, err = run(capsys, "kitti-split", "--out-dir", str(tmp_path / "a"))
     assert code == 0 and out.split() == [str(tmp_path / "a" / n) for n in ("kitti2015_train.txt", "kitti2015_val.txt")]
-    assert data_main(["kitti-split", "--out-dir", str(tmp_path / "b")]) == 0  # the module alias, the same code
-    capsys.readouterr()
-    assert (tmp_path / "a" / "kitti2015_val.txt").read_bytes() == (tmp_path / "b" / "kitti2015_val.txt").read_bytes()
     code, out, err = run(capsys, "crl-filter", "--root", str(tmp_path / "nowhere"), "--split", "TEST", "--out",
                          str(tmp_path / "l.txt"))
     assert code == 1 and len(err.splitlines()) == 1 and err.startswith("msfnet-caffe: error: "), err
-    with pytest.raises(SystemExit):  # the alias offers the data tools only
-        data_main(["net", "--model", "x"])
-    capsys.readouterr()
 
 
 def test_usage_errors_exit_2(capsys):

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 import torch
 
-from msfnet_caffe.caffemodel import write_caffemodel
-from msfnet_caffe.cli import main
+from msfnet_caffe.files.caffemodel import write_caffemodel
+from msfnet_caffe.cli.command_line import main
 from msfnet_caffe.crl import CRLScript, imresize_nearest, is_crl_deploy, matlab_round, nearest_indices
 from msfnet_caffe.data.formats import write_image
 from msfnet_caffe.inference import DisparityPredictor, predictor_for

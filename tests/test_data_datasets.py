@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from msfnet_caffe.data import lists
-from msfnet_caffe.data.__main__ import main as data_main
+from msfnet_caffe.cli import main as cli_main
 from msfnet_caffe.data.datasets import KITTI2015, FlyingThings3D, SampleFiles, StereoDataset
 from msfnet_caffe.data.formats import DataError, read_list_file, write_image, write_pfm
 from msfnet_caffe.data.sampling import centre_origin, crop_origin, epoch_order
@@ -190,7 +190,7 @@ def test_crl_filter_and_list(tmp_path):
     assert result.kept == [ids[0], ids[3], ids[4]] and result.dropped == [ids[1], ids[2]] and not result.bad
     assert lists.crl_filter(tmp_path, "TRAIN", workers=2).kept == result.kept
     out = tmp_path / "lists" / "train.txt"
-    assert data_main(["crl-filter", "--root", str(tmp_path), "--split", "TRAIN", "--out", str(out)]) == 0
+    assert cli_main(["crl-filter", "--root", str(tmp_path), "--split", "TRAIN", "--out", str(out)]) == 0
     assert [s.id for s in FlyingThings3D(tmp_path, list_file=out).samples] == result.kept
     assert "kept 3 of 5 (dropped 2, unreadable 0)" in out.read_text()
     broken = FlyingThings3D.files_of(tmp_path, ids[3], "clean").disparity
@@ -199,7 +199,7 @@ def test_crl_filter_and_list(tmp_path):
         lists.crl_filter(tmp_path, "TRAIN")
     skipping = lists.crl_filter(tmp_path, "TRAIN", skip_bad=True)
     assert skipping.kept == [ids[0], ids[4]] and [b[0] for b in skipping.bad] == [ids[3]]
-    assert data_main(["crl-filter", "--root", str(tmp_path), "--split", "TRAIN", "--out", str(out)]) == 1
+    assert cli_main(["crl-filter", "--root", str(tmp_path), "--split", "TRAIN", "--out", str(out)]) == 1
 
 
 def test_committed_kitti_split_regenerates(tmp_path):
@@ -207,7 +207,7 @@ def test_committed_kitti_split_regenerates(tmp_path):
     assert len(train) == 160 and len(val) == 40 and not set(train) & set(val)
     assert sorted(train + val) == [f"training/{i:06d}_10" for i in range(200)]
     assert lists.kitti2015_split(lists.KITTI2015_SPLIT_SEED + 1) != (train, val)
-    assert data_main(["kitti-split", "--out-dir", str(tmp_path)]) == 0
+    assert cli_main(["kitti-split", "--out-dir", str(tmp_path)]) == 0
     for name in ("kitti2015_train.txt", "kitti2015_val.txt"):
         assert (tmp_path / name).read_bytes() == (REPO / "prototxt" / name).read_bytes(), name
     assert [i for i, _ in read_list_file(REPO / "prototxt" / "kitti2015_val.txt")] == val

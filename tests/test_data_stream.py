@@ -15,7 +15,7 @@ from msfnet_caffe.data.datasets import FlyingThings3D
 from msfnet_caffe.data.formats import DataError
 from msfnet_caffe.data.sampling import epoch_order
 from msfnet_caffe.data.stream import BatchPositions, StereoBatches, StereoStream
-from msfnet_caffe.workers import worker_context
+from msfnet_caffe.runtime.workers import worker_context
 from msfnet_caffe.data.testing import write_sceneflow_tree
 
 SEED = 11

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from msfnet_caffe.data import synthetic
+from msfnet_caffe.cli import main
 from msfnet_caffe.data.datasets import SyntheticStereo
 from msfnet_caffe.data.formats import DataError
 from msfnet_caffe.data.synthetic import Rectangle, Surface, Texture, generate, render, render_sample
@@ -147,13 +147,13 @@ def test_generator_refuses_foreign_folders_and_loader_wants_a_manifest(tmp_path)
 
 def test_command_line(tmp_path):
     out = tmp_path / "set"
-    done = subprocess.run([sys.executable, "-m", "msfnet_caffe.data.synthetic", "--out", str(out), "--train", "2",
+    done = subprocess.run([sys.executable, "-m", "msfnet_caffe", "synthetic", "--out", str(out), "--train", "2",
                            "--test", "1", "--height", "16", "--width", "32", "--seed", "3", "--workers", "1",
                            "--progress"], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert "wrote 2 TRAIN + 1 TEST pairs of 16x32" in done.stdout and "[3/3] 100%" in done.stderr
     assert len(SyntheticStereo(out, "TEST")) == 1
-    assert synthetic.main(["--out", str(tmp_path / "set" / "frames_cleanpass"), "--train", "1"]) == 1
+    assert main(["synthetic", "--out", str(tmp_path / "set" / "frames_cleanpass"), "--train", "1"]) == 1
 
 
 @pytest.mark.parametrize("limit", [12.0, 40.0])

@@ -14,10 +14,10 @@ from subprocess_helpers import Command
 from test_evaluate import TerminalStream, render_terminal
 from test_infer import TINY_DEPLOY
 
-import msfnet_caffe.demo as demo
+import msfnet_caffe.cli.demo as demo
 from msfnet_caffe.data import SyntheticStereo
 from msfnet_caffe.data.synthetic import generate
-from msfnet_caffe.demo import TrainingProjection
+from msfnet_caffe.cli.demo import TrainingProjection
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -135,8 +135,8 @@ def test_fast_demo_on_a_terminal_keeps_every_line_whole(fast_demo):
 
 # The fast demo as a real command: the demo's files are set in a small launcher, then ``msfnet-caffe demo`` runs.
 LAUNCHER = '''import sys
-import msfnet_caffe.demo as demo
-from msfnet_caffe.cli import main
+import msfnet_caffe.cli.demo as demo
+from msfnet_caffe.cli.command_line import main
 demo.SOLVER, demo.DEPLOY = "tiny_solver.prototxt", "tiny_deploy.prototxt"
 demo.DATA_ARGUMENTS = {data!r}
 sys.exit(main(["demo"]))

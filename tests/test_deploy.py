@@ -1,4 +1,4 @@
-"""The deploy command (msfnet_caffe.deploy): the fork demo's template variables, the committed DispNetC template,
+"""The deploy command (msfnet_caffe.cli.deploy): the fork demo's template variables, the committed DispNetC template,
 an end-to-end run on a small synthetic pair through `msfnet-caffe deploy`, list mode, the errors, and weights
 with the layer names and blob shapes of the released DispNetCorr1D model."""
 from __future__ import annotations
@@ -11,10 +11,10 @@ import pytest
 import torch
 
 import msfnet_caffe.layers  # noqa: F401  (registers the layer types)
-from msfnet_caffe.caffemodel import CaffeLayer, CaffeWeightsError, write_caffemodel
-from msfnet_caffe.cli import main
+from msfnet_caffe.files.caffemodel import CaffeLayer, CaffeWeightsError, write_caffemodel
+from msfnet_caffe.cli.command_line import main
 from msfnet_caffe.data.formats import read_pfm
-from msfnet_caffe.deploy import TEMPLATE_PATH, dispnetc_template, fill_template, template_values
+from msfnet_caffe.cli.deploy import TEMPLATE_PATH, dispnetc_template, fill_template, template_values
 from msfnet_caffe.errors import LocatedError
 from msfnet_caffe.models import dispnetc
 from msfnet_caffe.net import Net
@@ -355,7 +355,7 @@ def iresnet_layout_template(writer: str) -> str:
 
 
 def test_iresnet_rob_values_as_its_test_rob_py():
-    from msfnet_caffe.deploy import iresnet_rob_values
+    from msfnet_caffe.cli.deploy import iresnet_rob_values
 
     small = iresnet_rob_values(640, 480)  # 1.4 x 640 -> 896, 1.5 x 480 -> 768: under the cap
     assert (small["$ADAPTED_WIDTH"], small["$ADAPTED_HEIGHT"], small["$SCALE_WIDTH"]) == ("896", "768", "0.71428571")
@@ -404,7 +404,7 @@ def test_a_variable_no_script_fills_is_set_on_the_command_line(tmp_path, pair, c
 def test_weights_with_the_template_s_layer_names_and_shapes_load_and_run(tmp_path, pair, capsys):
     # A .caffemodel built from the template's declared shapes (the layout of a released iResNet model) loads by
     # name, shape-checked, and gives what the net with those weights gives; a blob of another shape is one line.
-    from msfnet_caffe.deploy import template_values as values_of
+    from msfnet_caffe.cli.deploy import template_values as values_of
 
     text = iresnet_layout_template('folder: "$TARGET_FOLDER" prefix: "$METHOD_NAME" suffix: ""')
     template = tmp_path / "deploy_iResNet_ROB.tpl.prototxt"
@@ -438,7 +438,7 @@ def test_weights_with_the_template_s_layer_names_and_shapes_load_and_run(tmp_pat
 
 def test_a_template_that_cannot_fit_in_the_free_memory_stops_before_the_work(tmp_path, pair, weights, capsys,
                                                                             monkeypatch):
-    from msfnet_caffe import memory
+    from msfnet_caffe.runtime import memory
 
     monkeypatch.setattr(memory, "_mem_available", lambda: 2 ** 20)  # 1 MiB: less than DispNetC's blobs here
     monkeypatch.setattr(memory, "_cgroup_room", lambda: None)

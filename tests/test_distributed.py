@@ -30,8 +30,8 @@ import pytest
 import torch
 from test_solver_resume import NET as NOISY_NET  # the same DummyData / Dropout net
 
-from msfnet_caffe.caffemodel import read_caffemodel
-from msfnet_caffe.device import DeviceError
+from msfnet_caffe.files.caffemodel import read_caffemodel
+from msfnet_caffe.runtime.device import DeviceError
 from msfnet_caffe.net_io import copy_from
 from msfnet_caffe.solver import (
     DataParallelGroup,
@@ -361,7 +361,7 @@ def output_lines(text: str) -> list[float]:
 
 
 def test_torchrun_command_line_equals_one_process_with_twice_the_batch(tmp_path, monkeypatch, capsys):
-    from msfnet_caffe.cli import main
+    from msfnet_caffe.cli.command_line import main
     from msfnet_caffe.data.synthetic import generate
 
     generate(tmp_path / "synthetic", train=4, test=1, height=64, width=128, seed=2, workers=1)

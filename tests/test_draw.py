@@ -1,4 +1,4 @@
-"""Net drawing (msfnet_caffe.draw and ``msfnet-caffe draw``): layers as nodes, blobs as edges."""
+"""Net drawing (msfnet_caffe.cli.draw and ``msfnet-caffe draw``): layers as nodes, blobs as edges."""
 from __future__ import annotations
 
 import re
@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 
 from msfnet_caffe import models
-from msfnet_caffe.cli import main
-from msfnet_caffe.draw import DrawError, draw, net_to_dot
+from msfnet_caffe.cli.command_line import main
+from msfnet_caffe.cli.draw import DrawError, draw, net_to_dot
 from msfnet_caffe.net import Net
 
 REPO = Path(__file__).resolve().parent.parent

@@ -14,14 +14,14 @@ import pytest
 from test_infer import write_pair, write_tiny_net
 
 from msfnet_caffe.classical import BMConfig, SGBMConfig, bm_disparity, sgbm_disparity
-from msfnet_caffe.cli import main
+from msfnet_caffe.cli.command_line import main
 from msfnet_caffe.data import KITTI2015, FlyingThings3D, SyntheticStereo
 from msfnet_caffe.data.synthetic import generate
 from msfnet_caffe.data.testing import write_kitti_tree, write_sceneflow_tree
-from msfnet_caffe.evaluate import KITTI_SPLIT_FILES, dataset_samples, evaluate, make_protocol
+from msfnet_caffe.cli.evaluate import KITTI_SPLIT_FILES, dataset_samples, evaluate, make_protocol
 from msfnet_caffe.inference import DisparityPredictor
 from msfnet_caffe.metrics import KittiAccumulator, KittiMetrics, MetricAccumulator
-from msfnet_caffe.predict import make_methods
+from msfnet_caffe.cli.predict import make_methods
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

@@ -14,16 +14,16 @@ import torch
 
 from msfnet_caffe import models
 from msfnet_caffe.classical import SGBMConfig, sgbm_disparity
-from msfnet_caffe.cli import main
+from msfnet_caffe.cli.command_line import main
 from msfnet_caffe.data.formats import read_kitti_disparity, read_pfm, write_image, write_pfm
 from msfnet_caffe.data.synthetic import render_sample
 from msfnet_caffe.data.testing import write_kitti_tree
-from msfnet_caffe.device import DeviceError, select_device
+from msfnet_caffe.runtime.device import DeviceError, select_device
 from msfnet_caffe.inference import DisparityPredictor, padded_size
 from msfnet_caffe.metrics import MetricAccumulator, interpolate_background
 from msfnet_caffe.net import Net
 from msfnet_caffe.net_io import save
-from msfnet_caffe.predict import ProgressBar, read_pair_list
+from msfnet_caffe.cli.predict import ProgressBar, read_pair_list
 from msfnet_caffe.visualize import disparity_to_color, error_to_color
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -291,7 +291,7 @@ def test_missing_weights_and_kitti_frames_are_errors(tiny, tmp_path, capsys):
 
 
 def test_gpu_option():
-    # train, test and infer read --gpu with the same function (msfnet_caffe.device); one process, one device.
+    # train, test and infer read --gpu with the same function (msfnet_caffe.runtime.device); one process, one device.
     assert select_device(None, task="inference") == select_device("cpu", task="inference") == torch.device("cpu")
     count = torch.cuda.device_count() if torch.cuda.is_available() else 0
     with pytest.raises(DeviceError, match=rf"--gpu {count}:? (there is no CUDA device {count}|asks for CUDA, but CUDA "

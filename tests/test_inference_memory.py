@@ -14,7 +14,7 @@ REPO = Path(__file__).resolve().parent.parent
 SCRIPT = r"""
 import json, sys
 import numpy as np
-from msfnet_caffe.allocator import cache_large_blocks, caching_allocator_stats
+from msfnet_caffe.runtime.allocator import cache_large_blocks, caching_allocator_stats
 from msfnet_caffe.inference import DisparityPredictor
 
 cache_large_blocks()

@@ -11,7 +11,7 @@ import torch
 from layer_helpers import LAYER_AT, build, layer_text, make, where
 
 import msfnet_caffe.layers  # noqa: F401  (registers the layer types)
-from msfnet_caffe.caffemodel import CaffeLayer, CaffeWeightsError, write_caffemodel
+from msfnet_caffe.files.caffemodel import CaffeLayer, CaffeWeightsError, write_caffemodel
 from msfnet_caffe.layers.base import LayerError
 from msfnet_caffe.net import Net
 from msfnet_caffe.net_io import copy_from, save

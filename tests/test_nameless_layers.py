@@ -10,11 +10,11 @@ import pytest
 import torch
 
 import msfnet_caffe.layers  # noqa: F401  (registers the layer types)
-from msfnet_caffe.caffemodel import CaffeLayer, CaffeWeightsError, encode_caffemodel, read_caffemodel
+from msfnet_caffe.files.caffemodel import CaffeLayer, CaffeWeightsError, encode_caffemodel, read_caffemodel
 from msfnet_caffe.layers.base import LayerError
 from msfnet_caffe.net import Net
 from msfnet_caffe.net_io import copy_from, save
-from msfnet_caffe.protobuf_wire import length_delimited_field, string_field, varint_field
+from msfnet_caffe.files.protobuf_wire import length_delimited_field, string_field, varint_field
 
 INPUT = 'layer { name: "data" type: "Input" top: "data" input_param { shape { dim: 2 dim: 3 dim: 6 dim: 6 } } }\n'
 CONV = ('layer { type: "Convolution" bottom: "data" top: "conv" '

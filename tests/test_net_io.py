@@ -9,7 +9,7 @@ import pytest
 import torch
 from golden import all_cases
 
-from msfnet_caffe.caffemodel import (
+from msfnet_caffe.files.caffemodel import (
     CaffeLayer,
     CaffeModel,
     CaffeModelFormatError,

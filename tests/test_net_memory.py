@@ -15,12 +15,12 @@ import pytest
 from test_infer import run, write_pair, write_tiny_net
 
 import msfnet_caffe.layers  # noqa: F401  (registers the layer types)
-from msfnet_caffe import memory
+from msfnet_caffe.runtime import memory
 from msfnet_caffe.data.formats import read_pfm
 from msfnet_caffe.errors import OutOfMemoryError, UsageError
 from msfnet_caffe.inference import DisparityPredictor
 from msfnet_caffe.net import Net
-from msfnet_caffe.predict import OUTPUT_BYTES_PER_PIXEL
+from msfnet_caffe.cli.predict import OUTPUT_BYTES_PER_PIXEL
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -60,9 +60,9 @@ def test_the_estimate_follows_the_forwards_plan_worked_by_hand():
 MEASURE = r"""
 import json, sys, torch
 from msfnet_caffe import models
-from msfnet_caffe.allocator import cache_large_blocks, caching_allocator_stats
+from msfnet_caffe.runtime.allocator import cache_large_blocks, caching_allocator_stats
 from msfnet_caffe.net import Net
-from msfnet_caffe.predict import OUTPUT_BYTES_PER_PIXEL
+from msfnet_caffe.cli.predict import OUTPUT_BYTES_PER_PIXEL
 
 cache_large_blocks()
 report = []

@@ -1,4 +1,4 @@
-"""The protobuf wire format on its own (msfnet_caffe.protobuf_wire): no message definitions involved."""
+"""The protobuf wire format on its own (msfnet_caffe.files.protobuf_wire): no message definitions involved."""
 from __future__ import annotations
 
 import struct
@@ -6,7 +6,7 @@ import struct
 import numpy as np
 import pytest
 
-from msfnet_caffe.protobuf_wire import (
+from msfnet_caffe.files.protobuf_wire import (
     MessageWriter,
     Reader,
     WireType,

@@ -16,10 +16,10 @@ from pathlib import Path
 import pytest
 from subprocess_helpers import Command
 
-from msfnet_caffe.cli import main
+from msfnet_caffe.cli.command_line import main
 from msfnet_caffe.data.synthetic import generate
 from msfnet_caffe.proto import parse_file
-from msfnet_caffe.reproduce import CLAIMS, ROWS, Settings, _write_job_files, parse_seeds, summarise
+from msfnet_caffe.cli.reproduce import CLAIMS, ROWS, Settings, _write_job_files, parse_seeds, summarise
 
 REPO = Path(__file__).resolve().parent.parent
 ROWS_RUN = "dispnetc,1stack"  # the two cheapest rows

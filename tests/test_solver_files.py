@@ -1,5 +1,5 @@
 """Every solver file of prototxt/ (``solver_*.prototxt``, so a new one is covered when it is added) trains the
-net and reads the data that README's solver table and the file's own header name for it.
+net and reads the data that docs/training.md's solver tables and the file's own header name for it.
 
 Each solver is run as ``msfnet-caffe train --gpu cpu`` would run it, in a temporary working directory (the
 files' paths are relative to the current directory, as in Caffe) that holds fixture data in the layout of each
@@ -59,21 +59,26 @@ class ReadmeRow:
 
 
 def readme_rows() -> dict[str, ReadmeRow]:
-    """README's solver table, by solver file name."""
+    """docs/training.md's solver tables (solver -> net -> dataset; dataset -> root, samples, crops), by solver
+    file name."""
+    datasets, solvers = {}, []
+    for line in (REPO / "docs" / "training.md").read_text().splitlines():
+        cells = [cell.strip() for cell in line.strip().strip("|").split("|")]
+        if line.startswith("| `solver_"):
+            solver, net, dataset = cells
+            solvers.append((solver.strip("`"), net.strip("`"), dataset))
+        elif len(cells) == 4 and cells[0] in DATASET_CLASSES:
+            dataset, root, samples, crops = cells
+            found = re.findall(r"`([^`]+)`|split (\w+)", samples)
+            sizes = re.findall(r"(\d+)×(\d+)", crops)
+            assert len(found) == 2 and len(sizes) == 2, f"docs/training.md: TRAIN and TEST each in {line!r}"
+            datasets[dataset] = (root.strip("`"), found, sizes)
     rows = {}
-    for line in (REPO / "README.md").read_text().splitlines():
-        if not line.startswith("| `prototxt/solver_"):
-            continue
-        solver, net, data, samples, crops = (cell.strip() for cell in line.strip().strip("|").split("|"))
-        dataset_and_root = re.fullmatch(r"(\w+), `([^`]+)`", data)
-        assert dataset_and_root, f"README: 'DATASET, `root`' in {line!r}"
-        dataset, root = dataset_and_root.groups()
-        found = re.findall(r"`([^`]+)`|split (\w+)", samples)
-        sizes = re.findall(r"(\d+) × (\d+)", crops)
-        assert len(found) == 2 and len(sizes) == 2, f"README: TRAIN and TEST each in {line!r}"
-        path = solver.strip("`")
-        rows[Path(path).name] = ReadmeRow(
-            solver=path, net=net.strip("`"), dataset=dataset, root=root,
+    for solver, net, dataset in solvers:
+        assert dataset in datasets, f"docs/training.md: no row for the dataset {dataset} of {solver}"
+        root, found, sizes = datasets[dataset]
+        rows[solver] = ReadmeRow(
+            solver=f"prototxt/{solver}", net=f"prototxt/{net}", dataset=dataset, root=root,
             samples={phase: ("list_file", listed) if listed else ("split", split)
                      for phase, (listed, split) in zip(("TRAIN", "TEST"), found)},
             crops={phase: (int(h), int(w)) for phase, (h, w) in zip(("TRAIN", "TEST"), sizes)})
@@ -85,7 +90,7 @@ README_ROWS = readme_rows()
 
 def readme_row(solver_file: str) -> ReadmeRow:
     if solver_file not in README_ROWS:
-        pytest.fail(f"README's solver table (section Training) has no row for prototxt/{solver_file}")
+        pytest.fail(f"docs/training.md's solver table has no row for prototxt/{solver_file}")
     return README_ROWS[solver_file]
 
 
@@ -131,7 +136,8 @@ def workdir(tmp_path_factory):
 
 def test_readme_table_lists_every_solver_file():
     assert SOLVER_FILES, "no prototxt/solver_*.prototxt found"
-    assert sorted(README_ROWS) == SOLVER_FILES, "README's solver table needs one row per prototxt/solver_*.prototxt"
+    assert sorted(README_ROWS) == SOLVER_FILES, ("docs/training.md's solver table needs one row per "
+                                                 "prototxt/solver_*.prototxt")
     for name, row in README_ROWS.items():
         assert row.solver == f"prototxt/{name}" and row.dataset in DATASET_CLASSES, row
         assert (REPO / row.net).is_file(), f"README: {row.net} does not exist"

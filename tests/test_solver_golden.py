@@ -20,7 +20,7 @@ import pytest
 import torch
 from golden import all_cases
 
-from msfnet_caffe.caffemodel import read_caffemodel, read_solverstate
+from msfnet_caffe.files.caffemodel import read_caffemodel, read_solverstate
 from msfnet_caffe.net_io import copy_from
 from msfnet_caffe.solver import LearningRateSchedule, Solver, read_solver_parameter
 

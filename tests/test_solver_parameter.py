@@ -7,7 +7,7 @@ import logging
 import pytest
 import torch
 
-from msfnet_caffe.device import DeviceError
+from msfnet_caffe.runtime.device import DeviceError
 from msfnet_caffe.proto.caffe import Phase
 from msfnet_caffe.proto import SchemaError
 from msfnet_caffe.solver import (

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from msfnet_caffe.caffemodel import read_caffemodel, read_solverstate
+from msfnet_caffe.files.caffemodel import read_caffemodel, read_solverstate
 from msfnet_caffe.solver import ResumeStateError, Solver, SolverAction, SolverError, read_solver_parameter
 
 pytestmark = pytest.mark.usefixtures("one_thread")

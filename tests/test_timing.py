@@ -1,4 +1,4 @@
-"""``caffe time`` (msfnet_caffe.timing and ``msfnet-caffe time``): layer-by-layer backward equals autograd's,
+"""``caffe time`` (msfnet_caffe.cli.timing and ``msfnet-caffe time``): layer-by-layer backward equals autograd's,
 and the output has Caffe's layout."""
 from __future__ import annotations
 
@@ -10,10 +10,10 @@ import torch
 from golden import CASES
 
 from msfnet_caffe import models
-from msfnet_caffe.cli import main
+from msfnet_caffe.cli.command_line import main
 from msfnet_caffe.net import Net
 import msfnet_caffe.ops as ops
-from msfnet_caffe.timing import (
+from msfnet_caffe.cli.timing import (
     CopyRate,
     Machine,
     MatmulRate,

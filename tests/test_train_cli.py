@@ -13,10 +13,10 @@ import pytest
 import torch
 from subprocess_helpers import Command
 
-from msfnet_caffe.cli import main
+from msfnet_caffe.cli.command_line import main
 from msfnet_caffe.proto import parse_file, to_text
 from msfnet_caffe.solver import SolverAction
-from msfnet_caffe.train import ProgressLine, SignalHandler
+from msfnet_caffe.cli.train import ProgressLine, SignalHandler
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

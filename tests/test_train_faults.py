@@ -18,13 +18,13 @@ import pytest
 from subprocess_helpers import Command, descendants, wait_until_gone
 from training_helpers import STEREO_NET, make_synthetic_set
 
-from msfnet_caffe.caffemodel import (
+from msfnet_caffe.files.caffemodel import (
     CaffeModelFormatError,
     encode_solverstate,
     read_caffemodel,
     read_solverstate,
 )
-from msfnet_caffe.protobuf_wire import Reader
+from msfnet_caffe.files.protobuf_wire import Reader
 
 TRAIN = ["msfnet_caffe", "train", "--solver", "solver.prototxt"]
 

@@ -6,8 +6,8 @@ import math
 
 import pytest
 
-from msfnet_caffe.cli import main
-from msfnet_caffe.training_log import parse_log, plot_log, write_csv
+from msfnet_caffe.cli.command_line import main
+from msfnet_caffe.cli.training_log import parse_log, plot_log, write_csv
 
 # Lines as BVLC Caffe writes them (glog prefix, the solver's spacing), across New Year's Eve, with a test block
 # before the first iteration (test_initialization), an old-style loss line and a NaN loss.

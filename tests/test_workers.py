@@ -1,4 +1,4 @@
-"""Worker processes (msfnet_caffe.workers): a worker that fails at import, raises or dies ends the job with one
+"""Worker processes (msfnet_caffe.runtime.workers): a worker that fails at import, raises or dies ends the job with one
 error carrying its own error, within seconds; workers import the package their owner runs, whatever the current
 directory holds; the data loaders' workers report the same way."""
 from __future__ import annotations
@@ -13,7 +13,7 @@ import pytest
 from subprocess_helpers import default_signals, wait_until_gone
 
 from msfnet_caffe.data.synthetic import generate
-from msfnet_caffe.workers import Deferred, WorkerError, parallel_map
+from msfnet_caffe.runtime.workers import Deferred, WorkerError, parallel_map
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -120,11 +120,11 @@ def test_workers_import_the_owner_s_package_not_the_one_in_the_current_directory
         import os, sys
         sys.path.insert(1, {str(REPO)!r})  # the package this process runs (after the script's own folder)
         import msfnet_caffe
-        from msfnet_caffe.workers import parallel_map
+        from msfnet_caffe.runtime.workers import parallel_map
         assert os.path.dirname(msfnet_caffe.__file__) == {str(REPO / "msfnet_caffe")!r}, msfnet_caffe.__file__
         if __name__ == "__main__":
             pids = [os.getpid()] * 4
-            print(list(parallel_map(("msfnet_caffe.workers", "_alive"), pids, processes=2, job="probe")))
+            print(list(parallel_map(("msfnet_caffe.runtime.workers", "_alive"), pids, processes=2, job="probe")))
     """))
     result = subprocess.run([sys.executable, str(script)], cwd=fake, capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr

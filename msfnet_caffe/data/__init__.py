@@ -3,8 +3,8 @@ the synthetic set), the deterministic choices of order and crops (:mod:`.samplin
 worker processes (:mod:`.stream`), the CRL filter and the KITTI split (:mod:`.lists`), and the synthetic
 generator (:mod:`.synthetic`, imported on its own).
 
-The one-off jobs are ``msfnet-caffe crl-filter|kitti-split|synthetic ...`` (:mod:`msfnet_caffe.cli`; ``python -m
-msfnet_caffe.data ...`` is an alias, see ``__main__``).
+The one-off jobs are the commands ``msfnet-caffe crl-filter|kitti-split|synthetic ...``
+(:mod:`msfnet_caffe.cli.command_line`); this package does not import the command line.
 """
 from .datasets import KITTI2015, TARGETS, FlyingThings3D, SampleFiles, StereoDataset, SyntheticStereo
 from .formats import (

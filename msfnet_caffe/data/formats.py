@@ -23,7 +23,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from msfnet_caffe.atomic import write_atomically
+from msfnet_caffe.files.atomic import write_atomically
 from msfnet_caffe.errors import FileError
 
 __all__ = ["DataError", "read_image", "read_kitti_disparity", "read_label_png", "read_list_file", "read_pfm",

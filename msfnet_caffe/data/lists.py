@@ -22,7 +22,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..workers import parallel_map
+from ..runtime.workers import parallel_map
 from .datasets import FlyingThings3D, _read_disparity
 from .formats import DataError, write_list_file
 
@@ -97,7 +97,7 @@ def write_crl_list(root: str | os.PathLike, split: str, out: str | os.PathLike, 
     header = [f"FlyingThings3D {split}, CRL filter: kept iff at most {max_fraction:g} of the disparities exceed "
               f"{threshold:g} px",
               f"kept {len(result.kept)} of {total} (dropped {len(result.dropped)}, unreadable {len(result.bad)})",
-              "written by: python -m msfnet_caffe.data crl-filter"]
+              "written by: msfnet-caffe crl-filter"]
     write_list_file(out, result.kept, header)
     return result
 
@@ -117,6 +117,6 @@ def write_kitti2015_split(out_dir: str | os.PathLike, seed: int = KITTI2015_SPLI
         header = [f"KITTI 2015 stereo: the {len(ids)} {role} frames of the paper's random 160/40 split of the 200 "
                   f"training frames",
                   f"rule: the 160 ids whose sha256('{seed}:<id>') hex digests sort first train, the rest validate",
-                  f"regenerate: python -m msfnet_caffe.data kitti-split --seed {seed} --out-dir <folder>"]
+                  f"regenerate: msfnet-caffe kitti-split --seed {seed} --out-dir <folder>"]
         write_list_file(path, ids, header)
     return paths

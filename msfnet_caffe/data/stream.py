@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 import torch
 
-from ..workers import Deferred, WorkerError, start_worker, worker_context
+from ..runtime.workers import Deferred, WorkerError, start_worker, worker_context
 from .datasets import TARGETS, StereoDataset
 from .formats import DataError
 from .sampling import epoch_order
@@ -186,7 +186,7 @@ class StereoBatches:
             workers = self.num_workers
             items, init = _LoaderItems(self.stream), None
             if workers:
-                # What the workers receive is msfnet_caffe.workers' (see there): they watch this process, leave
+                # What the workers receive is msfnet_caffe.runtime.workers' (see there): they watch this process, leave
                 # signals to it, and report a failed import as an error item instead of dying silently at start.
                 items = Deferred.of_object(items, failure_key="error")
                 init = functools.partial(start_worker, os.getpid())

@@ -31,7 +31,7 @@ A/NNNN/{left,right}/FFFF.png``, ``disparity/<split>/A/NNNN/left/FFFF.pfm``, ``oc
 max_disparity, i), not on how many samples are generated.
 
 ``msfnet-caffe synthetic --out DIR [--train 200] [--test 40] [--height 256] [--width 512] [--seed 0]
-[--max-disparity D] [--workers N]`` (also ``python -m msfnet_caffe.data.synthetic ...``).
+[--max-disparity D] [--workers N]``.
 """
 from __future__ import annotations
 
@@ -39,19 +39,18 @@ import json
 import math
 import os
 import shutil
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 
-from ..atomic import write_atomically
+from ..files.atomic import write_atomically
 from ..errors import UsageError
-from ..workers import parallel_map
+from ..runtime.workers import parallel_map
 from .formats import write_image, write_label_png, write_pfm
 
-__all__ = ["DEFAULTS", "RenderedPair", "Surface", "Texture", "generate", "main", "random_scene", "render",
+__all__ = ["DEFAULTS", "RenderedPair", "Surface", "Texture", "generate", "random_scene", "render",
            "render_sample", "sample_id"]
 
 DEFAULTS = {"train": 200, "test": 40, "height": 256, "width": 512, "seed": 0, "max_disparity": None}
@@ -434,14 +433,3 @@ def generate(out: str | os.PathLike, train: int = DEFAULTS["train"], test: int =
                          "disparity_max": max(s["max"] for s in stats),
                          "occluded_fraction": sum(s["occluded"] for s in stats) / len(stats)}
     return manifest
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m msfnet_caffe.data.synthetic ARGS``: an alias of ``msfnet-caffe synthetic ARGS``."""
-    from msfnet_caffe.cli import data_main
-
-    return data_main(["synthetic", *(sys.argv[1:] if argv is None else argv)])
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -38,7 +38,7 @@ import logging
 import numpy as np
 import torch
 
-from msfnet_caffe.caffemodel import CaffeLayer, CaffeWeightsError
+from msfnet_caffe.files.caffemodel import CaffeLayer, CaffeWeightsError
 from msfnet_caffe.proto.caffe import Phase
 from msfnet_caffe.proto.caffe_layers import AUGMENTATION_PARAMETER, RANDOM_GENERATOR_PARAMETER
 

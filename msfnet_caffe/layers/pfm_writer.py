@@ -18,7 +18,7 @@ import os
 import numpy as np
 import torch
 
-from msfnet_caffe.atomic import write_atomically
+from msfnet_caffe.files.atomic import write_atomically
 from msfnet_caffe.proto.caffe_layers import WRITER_PARAMETER
 
 from .base import Layer, Shape, shape_str

@@ -48,9 +48,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from msfnet_caffe.atomic import FileGroup
-from msfnet_caffe.caffemodel import SolverState, caffemodel_chunks, encode_solverstate, read_solverstate
-from msfnet_caffe.device import select_device as _select_device
+from msfnet_caffe.files.atomic import FileGroup
+from msfnet_caffe.files.caffemodel import SolverState, caffemodel_chunks, encode_solverstate, read_solverstate
+from msfnet_caffe.runtime.device import select_device as _select_device
 from msfnet_caffe.errors import MsfnetCaffeError, allocation_failure
 from msfnet_caffe.net import Net, out_of_memory
 from msfnet_caffe.net_io import copy_from, to_caffe_layers
@@ -123,7 +123,7 @@ def cpp_float(value) -> str:
 
 def select_device(gpu: str | None, spec: SolverSpec | None = None, *,
                   launch: LaunchEnvironment | None = None) -> torch.device:
-    """The device of caffe's ``-gpu`` flag for training (:func:`msfnet_caffe.device.select_device`): ``None`` →
+    """The device of caffe's ``-gpu`` flag for training (:func:`msfnet_caffe.runtime.device.select_device`): ``None`` →
     the solver's ``solver_mode: GPU`` / ``device_id`` when the file sets solver_mode (caffe.proto's default GPU
     counts only when written, as in ``caffe train``), else the CPU; ``"cpu"``; ``"all"`` (every CUDA device);
     ``"N"`` or ``"N,M"``. One process trains on one device: several ids (or ``all`` with several devices) need
@@ -659,7 +659,7 @@ class Solver:
         return self._on_main(lambda: self._write_snapshot(rank_states))
 
     def _write_snapshot(self, rank_states: list[dict] | None) -> SnapshotFiles:
-        """The three files, written as one :class:`~msfnet_caffe.atomic.FileGroup`: every file is written and
+        """The three files, written as one :class:`~msfnet_caffe.files.atomic.FileGroup`: every file is written and
         flushed before any is renamed into place, the ``.solverstate`` (what a resume names) last, so a failed
         write leaves no file of this iteration and every earlier snapshot as it was."""
         model_filename = self._snapshot_filename(".caffemodel")

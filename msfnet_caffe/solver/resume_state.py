@@ -56,7 +56,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 import torch
 
-from msfnet_caffe.atomic import FileRecord, file_record, write_atomically
+from msfnet_caffe.files.atomic import FileRecord, file_record, write_atomically
 from msfnet_caffe.errors import MsfnetCaffeError
 
 __all__ = ["FORMAT", "VERSION", "ResumeStateError", "apply_resume_state", "check_resume_iteration",

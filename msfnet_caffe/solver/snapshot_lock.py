@@ -23,7 +23,7 @@ import socket
 import sys
 from pathlib import Path
 
-from msfnet_caffe.atomic import temporary_files
+from msfnet_caffe.files.atomic import temporary_files
 from msfnet_caffe.errors import MsfnetCaffeError
 
 __all__ = ["SnapshotPrefixInUse", "SnapshotPrefixLock", "lock_path", "remove_stale_temporaries"]

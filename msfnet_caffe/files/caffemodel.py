@@ -2,7 +2,7 @@
 (``.solverstate``) files without the ``protobuf`` package.
 
 The files are protocol-buffer messages from ``caffe.proto`` (``NetParameter``
-and ``SolverState``), read and written with :mod:`msfnet_caffe.protobuf_wire`
+and ``SolverState``), read and written with :mod:`msfnet_caffe.files.protobuf_wire`
 (the wire format, which knows no message). This module holds the few Caffe
 messages the weights and the solver state need:
 
@@ -47,11 +47,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from msfnet_caffe.atomic import write_atomically
+from msfnet_caffe.files.atomic import write_atomically
 from msfnet_caffe.errors import MsfnetCaffeError
 from msfnet_caffe.proto.caffe import Phase
 from msfnet_caffe.proto.caffe_layers import V0_LAYER_TYPES, V1_LAYER_TYPES
-from msfnet_caffe.protobuf_wire import (
+from msfnet_caffe.files.protobuf_wire import (
     MessageWriter,
     Reader,
     WireField,

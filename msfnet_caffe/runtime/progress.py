@@ -1,7 +1,7 @@
 """A status line on a stream: redrawn in place on a terminal (``\\r`` and erase-line), one line per update
 elsewhere, at most one update per ``min_interval`` seconds (0.2 s on a terminal, 2 s elsewhere) unless forced.
 ``clear`` / ``redraw`` let other output (log lines, result rows) pass above it. The training progress line
-(:mod:`msfnet_caffe.train`) and the progress bar (:class:`ProgressBar`: ``infer``, ``test``, the demo's
+(:mod:`msfnet_caffe.cli.train`) and the progress bar (:class:`ProgressBar`: ``infer``, ``test``, the demo's
 evaluation, and through :func:`progress_callback` ``crl-filter`` and ``synthetic``) are texts on it; nothing else
 draws ``\\r`` lines; :class:`ResultPrinter` prints result rows around the bar.
 """

@@ -18,7 +18,7 @@ import shutil
 import subprocess
 from pathlib import Path
 
-from msfnet_caffe.atomic import write_atomically
+from msfnet_caffe.files.atomic import write_atomically
 from msfnet_caffe.errors import MsfnetCaffeError
 from msfnet_caffe.layers.base import shape_str
 

@@ -46,7 +46,7 @@ from typing import TextIO
 import numpy as np
 
 from msfnet_caffe.errors import FileError, MissingFileError, UsageError
-from msfnet_caffe.progress import duration, erase_line
+from msfnet_caffe.runtime.progress import duration, erase_line
 
 __all__ = ["DATA_ARGUMENTS", "MEASURED_DURATIONS", "DemoStopped", "LearningCurve", "TrainingProjection",
            "plot_curve", "run_demo"]
@@ -60,7 +60,7 @@ DATA = Path("data/synthetic")
 DATA_ARGUMENTS = {"train": 400, "test": 40, "height": 128, "width": 256, "seed": 0, "max_disparity": 32}
 
 
-# The whole demo's duration where it was measured (README, "The main job"), as (machine, minutes): one whole run,
+# The whole demo's duration where it was measured (docs/main-job.md), as (machine, minutes): one whole run,
 # 302 s wall, its training 266 s (0.66 s per iteration, data loading included) and 36 s to generate the set and
 # evaluate.
 MEASURED_DURATIONS = (("an AVX2 AMD EPYC with a 190 GFLOP/s matmul", 5.0),)
@@ -226,7 +226,7 @@ class LearningCurve:
         self._since = self.clock()
 
     def _write(self) -> None:
-        from msfnet_caffe.atomic import write_atomically
+        from msfnet_caffe.files.atomic import write_atomically
 
         text = io.StringIO()
         writer = csv.writer(text, lineterminator="\n")
@@ -253,7 +253,7 @@ def plot_curve(rows, path: Path, reference: tuple[str, dict[str, float]] | None 
     plt = _pyplot()
     if plt is None:
         return False
-    from msfnet_caffe.training_log import write_png
+    from msfnet_caffe.cli.training_log import write_png
 
     iterations = [row[0] for row in rows]
     figure, axes = plt.subplots(1, 2, figsize=(10, 3.6))
@@ -298,14 +298,14 @@ def run_demo(*, iterations: int | None = None, pairs: int = 40, stream: TextIO |
     (a ``.solverstate`` of an earlier demo run) resumes its training, as ``msfnet-caffe train --snapshot``."""
     import torch
 
-    from msfnet_caffe.caffemodel import read_solverstate_iter
+    from msfnet_caffe.files.caffemodel import read_solverstate_iter
     from msfnet_caffe.classical import sgbm_disparity
     from msfnet_caffe.data import SyntheticStereo
     from msfnet_caffe.inference import DisparityPredictor
     from msfnet_caffe.net_io import save
     from msfnet_caffe.solver import Solver, read_solver_parameter
-    from msfnet_caffe.timing import describe_machine
-    from msfnet_caffe.train import SignalHandler, train
+    from msfnet_caffe.cli.timing import describe_machine
+    from msfnet_caffe.cli.train import SignalHandler, train
 
     stream = stream if stream is not None else sys.stderr
     for path in (SOLVER, DEPLOY):
@@ -433,7 +433,7 @@ def _evaluate(methods, pairs, *, progress: bool = False, stream: TextIO | None =
     they are filled by the KITTI devkit's background interpolation, as the benchmark does with every sparse
     submission (the nets predict every pixel). ``keep_first`` receives the first pair's predictions."""
     from msfnet_caffe.metrics import MetricAccumulator
-    from msfnet_caffe.progress import progress_bar
+    from msfnet_caffe.runtime.progress import progress_bar
 
     accumulators = {name: MetricAccumulator(max_disparity=None, interpolate_missing=name == "StereoSGBM")
                     for name, _ in methods}

@@ -10,7 +10,7 @@ Writing: :func:`encode_varint`, :func:`encode_tag`, :func:`length_delimited_fiel
 :func:`string_field`, and :class:`MessageWriter`, which collects a message's encoded fields and writes them in
 field-number order (what C++ protobuf's serialiser does), repeated fields keeping their order.
 
-What the fields mean is the business of the modules that know the messages (:mod:`msfnet_caffe.caffemodel`).
+What the fields mean is the business of the modules that know the messages (:mod:`msfnet_caffe.files.caffemodel`).
 """
 from __future__ import annotations
 

@@ -58,14 +58,14 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TextIO
 
-from msfnet_caffe.atomic import write_atomically
+from msfnet_caffe.files.atomic import write_atomically
 from msfnet_caffe.errors import MissingFileError, MsfnetCaffeError, UsageError
-from msfnet_caffe.progress import duration, erase_line
+from msfnet_caffe.runtime.progress import duration, erase_line
 
 __all__ = ["CLAIMS", "CPU_SCHEDULE", "ROWS", "SCALES", "Claim", "Job", "ReproduceStopped", "Row", "parse_seeds",
            "reproduce", "summarise"]
 
-PROTOTXT = Path(__file__).resolve().parent.parent / "prototxt"
+PROTOTXT = Path(__file__).resolve().parents[2] / "prototxt"
 MANIFEST = "manifest.json"
 MANIFEST_FORMAT = "msfnet-caffe reproduce manifest"
 RESULT = "result.json"
@@ -332,13 +332,13 @@ def _check_inputs(settings: Settings) -> None:
         for what, path in (("--train-list", settings.train_list), ("--test-list", settings.test_list)):
             if not Path(path).is_file():
                 raise MissingFileError(path, f"reproduce {what}", "not found: write the CRL-filtered lists with "
-                                       "msfnet-caffe crl-filter (README, \"Data\")")
+                                       "msfnet-caffe crl-filter (docs/data.md)")
 
 
 def _ensure_synthetic(settings: Settings, say: Callable[[str], None]) -> None:
     """The CPU scale's data: the synthetic set at ``root``, generated as the demo's when it is not there."""
     from msfnet_caffe.data.synthetic import MANIFEST as SET_MANIFEST, generate
-    from msfnet_caffe.demo import DATA_ARGUMENTS
+    from msfnet_caffe.cli.demo import DATA_ARGUMENTS
 
     if (Path(settings.root) / SET_MANIFEST).is_file():
         return
@@ -431,7 +431,7 @@ class _Progress:
 def _train_job(settings: Settings, job: Job, solver_file: Path, progress: _Progress, say) -> None:
     """Trains the job to its max_iter from its last snapshot (its training time added to timing.json)."""
     from msfnet_caffe.solver import read_solver_parameter
-    from msfnet_caffe.train import SignalHandler, train
+    from msfnet_caffe.cli.train import SignalHandler, train
 
     max_iter = read_solver_parameter(solver_file).params.max_iter
     done = _snapshot_iterations(job)
@@ -461,8 +461,8 @@ def _add_training_seconds(job: Job, seconds: float) -> None:
 
 def _test_job(settings: Settings, job: Job, max_iter: int, machine: str) -> dict:
     """``msfnet-caffe test`` of the job's final snapshot on the held-out split; its result.json."""
-    from msfnet_caffe.evaluate import SceneFlowProtocol, dataset_samples, evaluate, open_dataset
-    from msfnet_caffe.predict import NetMethod
+    from msfnet_caffe.cli.evaluate import SceneFlowProtocol, dataset_samples, evaluate, open_dataset
+    from msfnet_caffe.cli.predict import NetMethod
 
     weights = f"{job.prefix}_iter_{max_iter}.caffemodel"
     if settings.scale == "cpu":
@@ -492,7 +492,7 @@ def _device(settings: Settings):
     solvers train on (``solver_mode: GPU``, device 0) where there is one."""
     import torch
 
-    from msfnet_caffe.device import select_device
+    from msfnet_caffe.runtime.device import select_device
 
     if settings.gpu is None:
         return torch.device("cuda:0" if settings.scale == "paper" and torch.cuda.is_available() else "cpu")
@@ -577,7 +577,7 @@ def _schedule_words(schedule: dict) -> str:
 
 
 def _plot(results: Sequence[dict], settings: Settings, path: Path) -> bool:
-    from msfnet_caffe.demo import _pyplot
+    from msfnet_caffe.cli.demo import _pyplot
 
     plt = _pyplot()
     if plt is None:
@@ -629,7 +629,7 @@ def reproduce(*, scale: str, out: str | os.PathLike, rows: Sequence[str] | None 
               gpu: str | None = None, stream: TextIO | None = None) -> list[dict]:
     """Runs (or continues) the reproduction into ``out`` (see the module docstring); the finished jobs'
     results. Raises :class:`ReproduceStopped` when a signal stopped it."""
-    from msfnet_caffe.timing import describe_machine
+    from msfnet_caffe.cli.timing import describe_machine
 
     stream = stream if stream is not None else sys.stderr
     say = _say_to(stream)

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from datetime import datetime, timedelta
 from pathlib import Path
 
-from msfnet_caffe.atomic import atomic_path, write_atomically
+from msfnet_caffe.files.atomic import atomic_path, write_atomically
 from msfnet_caffe.errors import FileError
 
 __all__ = ["LogTable", "TrainingLog", "parse_log", "plot_log", "write_csv", "write_png"]

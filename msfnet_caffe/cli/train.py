@@ -63,7 +63,7 @@ from typing import TextIO
 import torch
 
 from msfnet_caffe.errors import UsageError
-from msfnet_caffe.progress import StatusLine, duration
+from msfnet_caffe.runtime.progress import StatusLine, duration
 from msfnet_caffe.solver import (
     DataParallelGroup,
     LaunchEnvironment,
@@ -78,7 +78,7 @@ from msfnet_caffe.solver import (
 
 __all__ = ["EFFECTS", "NONFINITE_EFFECTS", "GlogFormatter", "ProgressLine", "SignalHandler", "train"]
 
-log = logging.getLogger("msfnet_caffe.train")
+log = logging.getLogger("msfnet_caffe.cli.train")
 
 # caffe.cpp's -sigint_effect / -sighup_effect values.
 EFFECTS = {"stop": SolverAction.STOP, "snapshot": SolverAction.SNAPSHOT, "none": SolverAction.NONE}
@@ -235,7 +235,7 @@ def _require_memory(model, device) -> None:
     train net's forward + backward and a test net's forward (the train net's blobs are still held while it
     tests), estimated from the shapes (:meth:`msfnet_caffe.net.Net.memory_estimate`). The parameters and the
     solver's history are allocated by now, so they are no longer part of what is needed."""
-    from msfnet_caffe.memory import require_fits
+    from msfnet_caffe.runtime.memory import require_fits
 
     need = model.net.memory_estimate().training
     need += max((net.memory_estimate().forward for net in model.test_nets), default=0)

@@ -52,10 +52,10 @@ __all__ = ["Deferred", "WorkerError", "end_workers_at_exit", "parallel_map", "st
 
 # Modules the fork server imports once: the first leaves SIGTERM / SIGHUP to the owner (see there), the other
 # saves each worker from importing torch and OpenCV again.
-FORKSERVER_PRELOAD = ["msfnet_caffe._forkserver_preload", "msfnet_caffe.data.stream"]
+FORKSERVER_PRELOAD = ["msfnet_caffe.runtime._forkserver_preload", "msfnet_caffe.data.stream"]
 
 # The folder holding the msfnet_caffe package this process runs (site-packages, or a source checkout).
-_PACKAGE_PARENT = str(Path(__file__).resolve().parent.parent)
+_PACKAGE_PARENT = str(Path(__file__).resolve().parents[2])
 _FORKSERVER_LOCK = threading.Lock()
 _EXIT_HANDLER_REGISTERED = False
 

@@ -133,10 +133,10 @@ def check_enabled(environ=None) -> bool:
 def mapped_bytes(need: int, device=None) -> int:
     """The memory a peak of ``need`` bytes in use takes from the machine: with the project's caching CPU allocator
     installed (the command line's default) up to 9/8 of it, the most that allocator keeps mapped over the bytes
-    ever in use (:mod:`msfnet_caffe.allocator`); else ``need``."""
+    ever in use (:mod:`msfnet_caffe.runtime.allocator`); else ``need``."""
     if device is not None and getattr(device, "type", str(device).split(":")[0]) != "cpu":
         return need
-    from msfnet_caffe.allocator import caching_allocator_stats
+    from msfnet_caffe.runtime.allocator import caching_allocator_stats
 
     return need * 9 // 8 if caching_allocator_stats().installed else need
 

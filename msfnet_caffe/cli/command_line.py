@@ -1,18 +1,16 @@
 """The ``msfnet-caffe`` command line (also ``python -m msfnet_caffe``).
 
-Commands: ``demo`` (the main job, :mod:`msfnet_caffe.demo`), ``reproduce`` (:mod:`msfnet_caffe.reproduce`), ``net``
-(below), ``draw`` (:mod:`msfnet_caffe.draw`),
-``time`` (:mod:`msfnet_caffe.timing`), ``plot-log`` (:mod:`msfnet_caffe.training_log`), ``train``
-(:mod:`msfnet_caffe.train`), ``test`` (:mod:`msfnet_caffe.evaluate`), ``infer`` (:mod:`msfnet_caffe.predict`) and
-the data tools ``crl-filter``, ``kitti-split`` (:mod:`msfnet_caffe.data.lists`) and ``synthetic``
-(:mod:`msfnet_caffe.data.synthetic`), also run by ``python -m msfnet_caffe.data`` (:func:`data_main`). Each module
-below keeps the logic; this one only parses arguments and reports errors.
+Commands: ``demo`` (the main job, :mod:`.demo`), ``reproduce`` (:mod:`.reproduce`), ``net`` (below), ``draw``
+(:mod:`.draw`), ``time`` (:mod:`.timing`), ``plot-log`` (:mod:`.training_log`), ``train`` (:mod:`.train`), ``test``
+(:mod:`.evaluate`), ``infer`` (:mod:`.predict`), ``deploy`` (:mod:`.deploy`) and the data tools ``crl-filter``,
+``kitti-split`` (:mod:`msfnet_caffe.data.lists`) and ``synthetic`` (:mod:`msfnet_caffe.data.synthetic`). Each
+module keeps the logic; this one only parses arguments and reports errors.
 
 At start-up (after parsing the arguments) the command line calls
-:func:`msfnet_caffe.allocator.cache_large_blocks` (torch's CPU allocator becomes a caching one: freed large blocks
-are kept for reuse, 1.4x to 2.3x faster MSFNet forwards than with fresh memory) unless ``MSFNET_CAFFE_MALLOC``
+:func:`msfnet_caffe.runtime.allocator.cache_large_blocks` (torch's CPU allocator becomes a caching one: freed large
+blocks are kept for reuse, 1.4x to 2.3x faster MSFNet forwards than with fresh memory) unless ``MSFNET_CAFFE_MALLOC``
 says otherwise (``mallopt``: glibc's thresholds instead; ``default``: neither) or the environment sets glibc's
-malloc itself (:func:`msfnet_caffe.allocator.cli_tuning`); ``-v`` logs what it did.
+malloc itself (:func:`msfnet_caffe.runtime.allocator.cli_tuning`); ``-v`` logs what it did.
 
 ``msfnet-caffe net --model NET.prototxt [--phase TRAIN|TEST] [--weights W.caffemodel] [-v]`` builds the net
 (Caffe's include / exclude rules select the layers of the phase, TEST by default), loads the weights if given
@@ -40,13 +38,13 @@ system); any other exception is a bug and shows its traceback; usage errors exit
 shows the net's INFO log (Caffe's setup lines) on stderr.
 
 ``msfnet-caffe train --solver S.prototxt [--weights W[,W2]] [--snapshot X.solverstate] [--gpu N|all|cpu]`` is
-Caffe's ``caffe train``; its logic is in :mod:`msfnet_caffe.train`.
+Caffe's ``caffe train``; its logic is in :mod:`msfnet_caffe.cli.train`.
 
 ``msfnet-caffe reproduce`` (the paper's Scene Flow rows trained, tested and set beside the paper's table) is
-:mod:`msfnet_caffe.reproduce`. ``msfnet-caffe test`` (``caffe test`` for stereo: a deploy net and / or SGBM / BM
-on a dataset or pair list, the paper's tables, a CSV) is :mod:`msfnet_caffe.evaluate`; ``msfnet-caffe infer``
-(disparity files, pictures, the KITTI submission) is :mod:`msfnet_caffe.predict`; ``msfnet-caffe deploy`` (a
-DispNet-fork deploy template run as the fork's demo script runs it) is :mod:`msfnet_caffe.deploy`.
+:mod:`msfnet_caffe.cli.reproduce`. ``msfnet-caffe test`` (``caffe test`` for stereo: a deploy net and / or SGBM / BM
+on a dataset or pair list, the paper's tables, a CSV) is :mod:`msfnet_caffe.cli.evaluate`; ``msfnet-caffe infer``
+(disparity files, pictures, the KITTI submission) is :mod:`msfnet_caffe.cli.predict`; ``msfnet-caffe deploy`` (a
+DispNet-fork deploy template run as the fork's demo script runs it) is :mod:`msfnet_caffe.cli.deploy`.
 """
 from __future__ import annotations
 
@@ -58,11 +56,11 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from msfnet_caffe.device import select_device
+from msfnet_caffe.runtime.device import select_device
 from msfnet_caffe.errors import MsfnetCaffeError, UsageError, require_file
 from msfnet_caffe.layers.base import shape_str
 
-__all__ = ["data_main", "layer_flops", "main"]
+__all__ = ["layer_flops", "main"]
 
 PROG = "msfnet-caffe"
 
@@ -135,7 +133,7 @@ def _add_net_command(commands) -> None:
 
 
 def _cmd_draw(args: argparse.Namespace, out) -> None:
-    from msfnet_caffe.draw import draw
+    from msfnet_caffe.cli.draw import draw
 
     net, _ = _net_with_weights(require_file(args.model, "model"), None, args.phase)
     path = draw(net, args.output, rankdir=args.rankdir, shapes=not args.no_shapes)
@@ -143,7 +141,7 @@ def _cmd_draw(args: argparse.Namespace, out) -> None:
 
 
 def _add_draw_command(commands) -> None:
-    from msfnet_caffe.draw import RANKDIRS
+    from msfnet_caffe.cli.draw import RANKDIRS
 
     draw = commands.add_parser("draw", help="draw a net as a graph (.dot, or .png/.svg/.pdf with Graphviz)",
                                description="Draw a net like Caffe's draw_net.py: layers as nodes, blobs as edges "
@@ -158,7 +156,7 @@ def _add_draw_command(commands) -> None:
 
 
 def _cmd_train(args: argparse.Namespace, out) -> None:
-    from msfnet_caffe.train import train
+    from msfnet_caffe.cli.train import train
 
     # Under torchrun only rank 0 reads the solver state (and sends it to the others): check it there alone.
     reads_state = os.environ.get("RANK", "0") == "0"
@@ -171,7 +169,7 @@ def _cmd_train(args: argparse.Namespace, out) -> None:
 
 
 def _add_train_command(commands) -> None:
-    from msfnet_caffe.train import EFFECTS, NONFINITE_EFFECTS
+    from msfnet_caffe.cli.train import EFFECTS, NONFINITE_EFFECTS
 
     train = commands.add_parser("train", help="train a net with a Caffe solver (as caffe train)",
                                 description="Train as Caffe's 'caffe train' does: Caffe's log lines on stderr, "
@@ -206,7 +204,7 @@ def _add_train_command(commands) -> None:
 def _cmd_time(args: argparse.Namespace, out) -> None:
     import torch
 
-    from msfnet_caffe.timing import format_report, time_net
+    from msfnet_caffe.cli.timing import format_report, time_net
 
     model, weights = _model_files(args)
     if args.iterations < 1:
@@ -233,7 +231,7 @@ def _add_time_command(commands) -> None:
 
 
 def _cmd_plot_log(args: argparse.Namespace, out) -> None:
-    from msfnet_caffe.training_log import parse_log, plot_log, write_csv
+    from msfnet_caffe.cli.training_log import parse_log, plot_log, write_csv
 
     log_path = Path(require_file(args.log, "log"))
     prefix = Path(args.out) if args.out else log_path.with_suffix("")
@@ -264,7 +262,7 @@ def _add_plot_log_command(commands) -> None:
 
 
 def _cmd_demo(args: argparse.Namespace, out) -> int:
-    from msfnet_caffe.demo import DemoStopped, run_demo
+    from msfnet_caffe.cli.demo import DemoStopped, run_demo
 
     for option, value in (("--iterations", args.iterations), ("--evaluate-every", args.evaluate_every),
                           ("--pairs", args.pairs)):
@@ -279,7 +277,7 @@ def _cmd_demo(args: argparse.Namespace, out) -> int:
 
 
 def _cmd_reproduce(args: argparse.Namespace, out) -> int:
-    from msfnet_caffe.reproduce import ReproduceStopped, reproduce
+    from msfnet_caffe.cli.reproduce import ReproduceStopped, reproduce
 
     try:
         reproduce(scale=args.scale, out=args.out, rows=args.rows.split(",") if args.rows else None, seeds=args.seeds,
@@ -291,7 +289,7 @@ def _cmd_reproduce(args: argparse.Namespace, out) -> int:
 
 
 def _add_reproduce_command(commands) -> None:
-    from msfnet_caffe.reproduce import ROWS, SCALES
+    from msfnet_caffe.cli.reproduce import ROWS, SCALES
 
     command = commands.add_parser(
         "reproduce", help="the paper's Scene Flow rows (Tables 2-5): train, test, and the table beside the paper's",
@@ -367,10 +365,10 @@ def _add_method_arguments(parser: argparse.ArgumentParser, *, method_metavar: st
 
 
 def _method_maker(args: argparse.Namespace, *, task: str, one: bool = False):
-    """``test``'s and ``infer``'s methods (net / sgbm / bm, :mod:`msfnet_caffe.predict`) from
+    """``test``'s and ``infer``'s methods (net / sgbm / bm, :mod:`msfnet_caffe.cli.predict`) from
     :func:`_add_method_arguments`' options, checked now (names, model and weights files, device); returns the
     function that builds them, given the SGBM / BM search range to use without ``--classical-max-disparity``."""
-    from msfnet_caffe.predict import make_methods, parse_method_names
+    from msfnet_caffe.cli.predict import make_methods, parse_method_names
 
     names = parse_method_names(args.method, have_model=args.model is not None, have_weights=args.weights is not None)
     if one and len(names) != 1:
@@ -392,7 +390,7 @@ def _method_maker(args: argparse.Namespace, *, task: str, one: bool = False):
 
 
 def _cmd_test(args: argparse.Namespace, out) -> None:
-    from msfnet_caffe.evaluate import (
+    from msfnet_caffe.cli.evaluate import (
         check_csv_path,
         classical_max_disparity_for,
         dataset_samples,
@@ -401,7 +399,7 @@ def _cmd_test(args: argparse.Namespace, out) -> None:
         open_dataset,
         pair_samples,
     )
-    from msfnet_caffe.predict import read_pair_list
+    from msfnet_caffe.cli.predict import read_pair_list
 
     if (args.dataset is None) == (args.pairs is None):
         raise UsageError("give a dataset (--dataset with --root) or --pairs LIST, one of them")
@@ -434,7 +432,7 @@ def _cmd_test(args: argparse.Namespace, out) -> None:
 
 
 def _add_test_command(commands) -> None:
-    from msfnet_caffe.evaluate import DATASETS
+    from msfnet_caffe.cli.evaluate import DATASETS
 
     test = commands.add_parser("test", help="score a deploy net (and/or SGBM, BM) on a stereo dataset, as caffe test",
                                description="Run a deploy net with trained weights, and/or OpenCV's StereoSGBM / "
@@ -465,7 +463,7 @@ def _add_test_command(commands) -> None:
 
 
 def _cmd_infer(args: argparse.Namespace, out) -> None:
-    from msfnet_caffe.predict import PairEntry, infer, kitti_submission, pairs_from_dirs, read_pair_list
+    from msfnet_caffe.cli.predict import PairEntry, infer, kitti_submission, pairs_from_dirs, read_pair_list
 
     modes = {"LEFT RIGHT": bool(args.images), "--pairs": args.pairs is not None,
              "--left-dir": args.left_dir is not None, "--kitti-submission": args.kitti_submission is not None}
@@ -550,11 +548,11 @@ def _add_infer_command(commands) -> None:
 
 
 def _cmd_deploy(args: argparse.Namespace, out) -> None:
-    from msfnet_caffe.deploy import run_deploy
+    from msfnet_caffe.cli.deploy import run_deploy
 
     if args.input_net is not None:
-        from msfnet_caffe.atomic import write_atomically
-        from msfnet_caffe.deploy import input_fed_net
+        from msfnet_caffe.files.atomic import write_atomically
+        from msfnet_caffe.cli.deploy import input_fed_net
 
         if args.left is not None or args.size is None:
             raise UsageError("--input-net OUT.prototxt takes --size WIDTHxHEIGHT and no images")
@@ -598,7 +596,7 @@ def _assignment(text: str) -> tuple[str, str]:
 
 
 def _add_deploy_command(commands) -> None:
-    from msfnet_caffe.deploy import SCRIPTS
+    from msfnet_caffe.cli.deploy import SCRIPTS
 
     deploy = commands.add_parser("deploy", help="run a DispNet-fork deploy.tpl.prototxt on a pair or two lists, as "
                                                 "the fork's demo.py",
@@ -635,7 +633,7 @@ def _add_deploy_command(commands) -> None:
 
 def _cmd_crl_filter(args: argparse.Namespace, out) -> None:
     from msfnet_caffe.data.lists import write_crl_list
-    from msfnet_caffe.progress import progress_callback
+    from msfnet_caffe.runtime.progress import progress_callback
 
     result = write_crl_list(args.root, args.split, args.out, workers=args.workers, skip_bad=args.skip_bad,
                             progress=progress_callback(args.progress, sys.stderr, unit="map"))
@@ -680,7 +678,7 @@ def _cmd_synthetic(args: argparse.Namespace, out) -> None:
     import time
 
     from msfnet_caffe.data.synthetic import generate
-    from msfnet_caffe.progress import progress_callback
+    from msfnet_caffe.runtime.progress import progress_callback
 
     start = time.perf_counter()
     manifest = generate(args.out, args.train, args.test, args.height, args.width, args.seed, args.workers,
@@ -709,12 +707,11 @@ def _add_synthetic_command(commands) -> None:
     synthetic.set_defaults(run=_cmd_synthetic)
 
 
-# Each command adds its subparser and sets ``run`` (a function of the parsed arguments and stdout). The data
-# tools are also ``python -m msfnet_caffe.data COMMAND`` (and ``python -m msfnet_caffe.data.synthetic``).
-_DATA_COMMAND_ADDERS = [_add_crl_filter_command, _add_kitti_split_command, _add_synthetic_command]
+# Each command adds its subparser and sets ``run`` (a function of the parsed arguments and stdout).
 _COMMAND_ADDERS = [_add_demo_command, _add_reproduce_command, _add_net_command, _add_draw_command,
                    _add_time_command, _add_plot_log_command, _add_train_command, _add_test_command,
-                   _add_infer_command, _add_deploy_command, *_DATA_COMMAND_ADDERS]
+                   _add_infer_command, _add_deploy_command, _add_crl_filter_command, _add_kitti_split_command,
+                   _add_synthetic_command]
 
 
 def _build_parser(prog: str = PROG, adders=_COMMAND_ADDERS) -> argparse.ArgumentParser:
@@ -746,12 +743,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     return _run(_build_parser(), argv)
 
 
-def data_main(argv: Sequence[str] | None = None, *, prog: str = "python -m msfnet_caffe.data") -> int:
-    """The data tools' commands alone (``crl-filter``, ``kitti-split``, ``synthetic``), as :func:`main` runs
-    them: ``python -m msfnet_caffe.data``."""
-    return _run(_build_parser(prog, _DATA_COMMAND_ADDERS), argv)
-
-
 def _run(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> int:
     args = parser.parse_args(argv)
     if getattr(args, "verbose", False):
@@ -760,12 +751,12 @@ def _run(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> int:
         root = logging.getLogger("msfnet_caffe")
         root.addHandler(handler)
         root.setLevel(logging.INFO)
-    from msfnet_caffe.allocator import cli_tuning
+    from msfnet_caffe.runtime.allocator import cli_tuning
 
     # Keep freed activations for reuse (the caching CPU allocator), unless MSFNET_CAFFE_MALLOC says otherwise
-    # (msfnet_caffe/allocator.py).
+    # (msfnet_caffe/runtime/allocator.py).
     try:
-        logging.getLogger("msfnet_caffe.allocator").info(cli_tuning().describe())
+        logging.getLogger("msfnet_caffe.runtime.allocator").info(cli_tuning().describe())
         status = args.run(args, sys.stdout)  # a command may return its exit status (the demo's 128 + signal)
     except MsfnetCaffeError as error:
         return _report(error)

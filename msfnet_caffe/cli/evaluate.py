@@ -9,7 +9,7 @@ Data (:func:`open_dataset`, full frames, in the datasets' order; ``limit`` keeps
 - ``kitti2015``: the training frames with ground truth: ``split`` ``val`` (default: the committed 40-frame
   validation list ``prototxt/kitti2015_val.txt``), ``train`` (``prototxt/kitti2015_train.txt``, 160) or
   ``training`` (all 200), or the ids of ``list_file``;
-- a pair list (:func:`msfnet_caffe.predict.read_pair_list`) whose lines all have a ground-truth column.
+- a pair list (:func:`msfnet_caffe.cli.predict.read_pair_list`) whose lines all have a ground-truth column.
 
 Protocols (:data:`PROTOCOLS`), chosen by the data: KITTI 2015 is measured as the official devkit does
 (:class:`~msfnet_caffe.metrics.KittiAccumulator`: D1 against disp_occ_0 "All" and disp_noc_0 "Noc", bg / fg by
@@ -40,7 +40,7 @@ from typing import TextIO
 
 import numpy as np
 
-from msfnet_caffe.atomic import write_atomically
+from msfnet_caffe.files.atomic import write_atomically
 from msfnet_caffe.data.datasets import KITTI2015, FlyingThings3D, StereoDataset, SyntheticStereo
 from msfnet_caffe.data.formats import DataError
 from msfnet_caffe.errors import UsageError
@@ -51,8 +51,8 @@ from msfnet_caffe.metrics import (
     KittiMetrics,
     MetricAccumulator,
 )
-from msfnet_caffe.predict import DisparityMethod, PairEntry, StereoSample, load_pair
-from msfnet_caffe.progress import ResultPrinter, progress_bar
+from msfnet_caffe.cli.predict import DisparityMethod, PairEntry, StereoSample, load_pair
+from msfnet_caffe.runtime.progress import ResultPrinter, progress_bar
 
 __all__ = [
     "DATASETS",
@@ -73,7 +73,7 @@ __all__ = [
     "write_csv",
 ]
 
-_PROTOTXT = Path(__file__).resolve().parent.parent / "prototxt"
+_PROTOTXT = Path(__file__).resolve().parents[2] / "prototxt"
 # KITTI split name -> the committed list file (None: every training frame found on disk).
 KITTI_SPLIT_FILES = {"val": _PROTOTXT / "kitti2015_val.txt", "train": _PROTOTXT / "kitti2015_train.txt",
                      "training": None}
@@ -165,7 +165,7 @@ def check_files(dataset: StereoDataset, limit: int | None = None) -> None:
 
 
 def dataset_samples(dataset: StereoDataset, limit: int | None = None) -> Iterator[StereoSample]:
-    """The first ``limit`` (default all) samples of a dataset as :class:`~msfnet_caffe.predict.StereoSample`;
+    """The first ``limit`` (default all) samples of a dataset as :class:`~msfnet_caffe.cli.predict.StereoSample`;
     their files are checked first (:func:`check_files`)."""
     check_files(dataset, limit)  # now, not at the first next()
     count = len(dataset) if limit is None else min(limit, len(dataset))

@@ -53,7 +53,7 @@ from msfnet_caffe.data.formats import (
 )
 from msfnet_caffe.errors import UsageError
 from msfnet_caffe.metrics import ImageMetrics, MetricAccumulator, interpolate_background
-from msfnet_caffe.progress import ProgressBar, ResultPrinter, progress_bar
+from msfnet_caffe.runtime.progress import ProgressBar, ResultPrinter, progress_bar
 from msfnet_caffe.visualize import (
     FIG4_LABELS,
     disparity_to_color,

@@ -15,7 +15,7 @@ Two remedies, both process-wide:
   by it, kept when freed and given to the next request of its size class (sizes rounded up by at most 1/32);
   the bytes it maps are kept within 9/8 of the most ever in use (past that it reuses the head of a larger cached
   block, grows a smaller one with ``mremap``, or unmaps cached blocks first). Training at 384 × 768 then runs as
-  fast as with :func:`keep_freed_memory` with about 1 GiB less resident memory (README, Benchmarks).
+  fast as with :func:`keep_freed_memory` with about 1 GiB less resident memory (docs/benchmarks.md).
   :func:`caching_allocator_stats` says what it holds, :func:`release_cached_blocks` gives its cache back.
   Tensors allocated before it keep their own deleter; smaller blocks stay with torch's default allocator.
 - :func:`keep_freed_memory` raises glibc's mmap and trim thresholds with ``mallopt`` so that such blocks come
