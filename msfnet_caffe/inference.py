@@ -4,8 +4,10 @@ A deploy net's Input layers fix its size, and MSFNet / DispNetC need heights and
 64. :class:`DisparityPredictor` therefore pads each pair at the bottom and the right, by repeating the last row
 and column, up to the next multiples of 64, runs its one net reshaped to that size (:meth:`Net.reshape`, as a
 pycaffe user reshapes the input blobs), and crops the disparity back to the pair's size: the top-left H × W of
-the output. A folder of many sizes thus runs in the memory of its largest pair. Padding keeps every pixel's disparity in the original pixel units, which resampling (DispNet's
-deploy scales the images to a fixed size and the disparity by the width ratio) would change by interpolation.
+the output. A folder of many sizes thus runs in the memory of its largest pair. Padding keeps every pixel's
+disparity in the original pixel units, which resampling (DispNet's deploy scales the images to a fixed size and
+the disparity by the width ratio) would change by interpolation; ``max_pixels`` resamples only the pairs larger
+than it asks, and a new size is first checked against the free memory (:meth:`DisparityPredictor.predict`).
 
 The net's two 3-channel fed blobs are the left and the right image, in the order the prototxt declares them;
 its output is the blob ``disp`` (or its only output). CRL's deploy files feed two more blobs and are run the way
@@ -77,7 +79,7 @@ class DisparityPredictor:
             raise UsageError(f"max_pixels must be at least 1, got {max_pixels}")
         # A pair of more pixels runs resized to at most this many (see predict); None: every pair at its size.
         self.max_pixels = max_pixels
-        # Compare each new size's memory estimate with the free memory before running it (see net_for); None:
+        # Compare each new size's memory estimate with the free memory before running it (see predict); None:
         # as MSFNET_CAFFE_MEMORY_CHECK says (msfnet_caffe.runtime.memory.check_enabled).
         self.check_memory = check_enabled() if check_memory is None else check_memory
         # What the caller needs per pixel of a pair after its forward, while the net's memory is still mapped
@@ -160,7 +162,9 @@ class DisparityPredictor:
         return _scaled(height, width, self.max_pixels)
 
     def predict(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
-        """Disparity (H, W) float32 in pixels for one pair of (H, W, 3) images of the same size."""
+        """Disparity (H, W) float32 in pixels for one pair of (H, W, 3) images of the same size: at its own size,
+        or resized for ``max_pixels``. With ``check_memory``, a size the net has not yet run at is first compared
+        with the free memory (an OutOfMemoryError before any work; see :meth:`pair_bytes`)."""
         for name, image in (("left", left), ("right", right)):
             if image.ndim != 3 or image.shape[2] != 3:
                 raise UsageError(f"the {name} image must be (H, W, 3), got shape {tuple(image.shape)}")
@@ -205,4 +209,3 @@ class DisparityPredictor:
                                  f"inputs of {padded[0]}x{padded[1]}; a disparity predictor needs [1, 1, {padded[0]}, "
                                  f"{padded[1]}] (full resolution, one channel)")
         return out[0, 0, :height, :width].float().cpu().numpy()
-

@@ -534,10 +534,7 @@ class Net(nn.Module):
         workspace = max((self.layers[i].workspace_bytes(*per_layer[i], itemsize) for i in range(len(self.layers))
                          if per_layer[i] is not None), default=0)
         needs_grad = self._versions_needing_grad()
-        by_reader: dict[tuple[int, int], _BlobVersion] = {}
-        for version in self._all_versions:
-            for reader in version.readers:
-                by_reader[(reader.layer, reader.bottom)] = version
+        by_reader = self._value_read_by()
         gradients, parameter_grads, backward_peak = 0, 0, 0
         alive: dict[int, int] = {}
         counted: set[int] = set()
@@ -563,12 +560,15 @@ class Net(nn.Module):
         training = max(activations + workspace, activations + backward_peak)
         return MemoryEstimate(parameters, forward_peak, training)
 
+    def _value_read_by(self) -> dict[tuple[int, int], _BlobVersion]:
+        """(layer index, bottom index) -> the blob value that bottom reads."""
+        return {(reader.layer, reader.bottom): version for version in self._all_versions for reader in version.readers}
+
     def _versions_needing_grad(self) -> set[int]:
         """The blob values a backward computes a gradient for (by ``id``): those that depend on a learnable
         parameter through bottoms that are not detached."""
         needing: set[int] = set()
-        by_reader = {(reader.layer, reader.bottom): version for version in self._all_versions
-                     for reader in version.readers}
+        by_reader = self._value_read_by()
         for index, layer in enumerate(self.layers):
             learns = any(blob.requires_grad for blob in layer.blobs)
             reads = any(id(by_reader[(index, j)]) in needing for j in range(len(layer.spec.bottoms))

@@ -191,11 +191,43 @@ class Layer(nn.Module):
     # --- Caffe's SetUp sequence -----------------------------------------------------------------------------
 
     def setup(self, bottom_shapes: Sequence[Shape], generator: torch.Generator | None = None) -> list[Shape]:
-        """Caffe's ``Layer::SetUp``: checks the arity, creates the blobs and returns the top shapes."""
+        """Caffe's ``Layer::SetUp``: checks the arity, creates the blobs (those the prototxt gives replace the
+        filled ones: :meth:`load_prototxt_blobs`) and returns the top shapes."""
         self.check_arity()
         bottom_shapes = [tuple(int(d) for d in shape) for shape in bottom_shapes]
         self.layer_setup(bottom_shapes, generator)
+        self.load_prototxt_blobs()
         return self.reshape(bottom_shapes)
+
+    def load_prototxt_blobs(self) -> None:
+        """Caffe's Layer constructor: blobs written in the prototxt (``blobs { shape { dim: ... } data: ... }``)
+        replace the filled ones, which is how Caffe skips a layer's parameter initialisation. There must be one per
+        learnable blob, each of the blob's shape (a legacy num/channels/height/width shape is the blob's shape
+        padded with 1s to 4 axes, as ``Blob::ShapeEquals``) and with one value per element (``data``, or
+        ``double_data``); else a LayerError at the blob."""
+        given = list(self.spec.layer.blobs)
+        if not given:
+            return
+        where = self.spec.layer.location_of("blobs")
+        if len(given) != len(self.blobs):
+            raise self.error(f"the prototxt gives {len(given)} blobs {{ }} but the layer has {len(self.blobs)} "
+                             f"learnable blob{'s' if len(self.blobs) != 1 else ''}", where)
+        for index, (proto, blob) in enumerate(zip(given, self.blobs)):
+            expected = tuple(blob.shape)
+            if proto.is_set("shape"):
+                shape, matches = tuple(proto.shape.dim), tuple(proto.shape.dim) == expected
+            else:
+                shape = (proto.num, proto.channels, proto.height, proto.width)
+                matches = len(expected) <= 4 and (1,) * (4 - len(expected)) + expected == shape
+            if not matches:
+                raise self.error(f"blob {index} is {shape_str(shape)} in the prototxt, but the layer's is "
+                                 f"{shape_str(expected)}", proto.location)
+            values = list(proto.data) or list(proto.double_data)
+            if len(values) != count(expected):
+                raise self.error(f"blob {index} of shape {shape_str(expected)} needs {count(expected)} values, the "
+                                 f"prototxt gives {len(values)}", proto.location)
+            with torch.no_grad():
+                blob.copy_(torch.tensor(values, dtype=torch.float64).reshape(expected))
 
     def reshape(self, bottom_shapes: Sequence[Shape]) -> list[Shape]:
         """Caffe's ``Layer::Reshape`` as ``Net::Reshape`` calls it on a set-up layer: the top shapes for these
