@@ -164,7 +164,8 @@ class Solver:
             that is not finite (checked before the update) or a learnable parameter that is not finite after it
             raises :class:`DivergenceError`, naming the iteration and the first layer (in forward order) whose
             parameters or tops hold such values, before any snapshot of that state. False: Caffe's behaviour.
-            The parameter check costs one pass over the parameters per iteration (``torch.isfinite``).
+            The parameter check costs one read-only pass over the parameters per iteration (their sums; see
+            ``_check_finite_parameters``).
 
     Attributes: ``spec``, ``net``, ``test_nets``, ``iter`` (updates done), ``current_step``, ``history`` (the
     rule's history blobs, Caffe's order), ``smoothed_loss``, ``test_scores`` (the last test's mean scores per
