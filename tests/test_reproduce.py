@@ -19,6 +19,7 @@ from subprocess_helpers import Command
 from msfnet_caffe.cli.command_line import main
 from msfnet_caffe.data.synthetic import generate
 from msfnet_caffe.proto import parse_file
+from msfnet_caffe.cli import reproduce
 from msfnet_caffe.cli.reproduce import CLAIMS, ROWS, Settings, _write_job_files, parse_seeds, summarise
 
 REPO = Path(__file__).resolve().parent.parent
@@ -185,3 +186,37 @@ def test_the_table_says_which_orderings_hold_and_by_how_many_seed_deviations(tmp
     assert "holds (+2, +2.0 seed sd) | does not hold (-0.2, -2.0 seed sd)" in claims[CLAIMS[0].words]
     assert "does not hold (-2, -2.0 seed sd) | holds (+0.3, +3.0 seed sd)" in claims["DispNetC above MSFNet"]
     assert len(claims) == 2  # only the claims whose rows were run
+
+
+def test_the_training_time_counts_only_the_iterations_that_led_to_the_final_snapshot(tmp_path, monkeypatch):
+    job = reproduce.Job(ROWS["1stack"], 1, tmp_path)
+    clock = [0.0]
+    monkeypatch.setattr(reproduce.time, "monotonic", lambda: clock[0])
+
+    class Solver:
+        iter = 0
+
+    def run(resumed_from, iterations, snapshot_every=2, seconds_each=10.0):
+        progress = reproduce._Progress(lambda line: None, job, 1, 1, 4, 0, resumed_from)
+        solver = Solver()
+        solver.iter = resumed_from or 0
+        for _ in range(iterations):
+            clock[0] += seconds_each
+            solver.iter += 1
+            if solver.iter % snapshot_every == 0:
+                Path(f"{job.prefix}_iter_{solver.iter}.solverstate").touch()
+            progress(solver)
+        progress.finish()
+
+    def timing():
+        return json.loads((tmp_path / "timing.json").read_text())
+
+    # A stale timing.json of a run whose snapshots are gone does not count: training from the start starts at 0.
+    (tmp_path / "timing.json").write_text(json.dumps({"training_seconds": 1e6}))
+    run(None, 3)  # iterations 1-3 (the first one warms up uncounted); snapshot 2 at 10 s; killed after 3, at 20 s
+    assert timing() == {"training_seconds": 20.0, "at_snapshot": {"2": 10.0}}
+    # Resumed from snapshot 2: iteration 3's lost 10 s are not counted, only what led to snapshot 4.
+    Path(f"{job.prefix}_iter_4.solverstate").unlink(missing_ok=True)
+    run(2, 2)
+    assert timing() == {"training_seconds": 20.0, "at_snapshot": {"2": 10.0, "4": 20.0}}
+    assert reproduce._training_seconds(job, 4) == 20.0

@@ -7,7 +7,8 @@ training StereoData's ``seed`` (its order and crops). Each (row, seed) is a *job
 ``DIR/<row>/seed<s>/`` holding what ran and what came of it:
 
 - ``solver.prototxt`` and ``train.prototxt``: the files the job trains with, for a reader to open;
-- ``snap_iter_<N>.*``: the solver's snapshots; ``train.log``: its log, Caffe's lines;
+- ``snap_iter_<N>.*``: the solver's snapshots; ``train.log``: its log, Caffe's lines, every run's appended;
+  ``timing.json``: the training time so far and when each snapshot was written;
 - ``test.txt`` / ``test.csv``: ``msfnet-caffe test``'s table of the final snapshot on the held-out split, with
   the row's deploy net from ``prototxt/``; ``result.json``: the job's figures, written last.
 
@@ -35,10 +36,11 @@ another process holds (``train``'s lock) is left to it.
 rather than one after another data-parallel (which would multiply the batch by the devices).
 
 Output, rewritten after every job: ``results.csv`` (one line per job: iterations, training seconds, > 3 px, EPE,
-the machine; the training seconds are the sum over the runs that trained the job, kept every minute, so a
-``kill -9`` loses at most a minute of them), ``table.md`` (the paper's layout: the paper's figures beside the measured mean ± sd over seeds, then
-for every ordering of errors the paper claims whether the measured means order the same way, and by how many
-seed standard deviations) and ``table.png`` (matplotlib, the ``[plot]`` extra).
+the machine; the training seconds are those of the iterations that led to the final snapshot: a resumed run
+goes on from the time recorded with its snapshot, so work an interruption lost is not counted), ``table.md``
+(the paper's layout: the paper's figures beside the measured mean ± sd over seeds, then for every ordering of
+errors the paper claims whether the measured means order the same way, and by how many seed standard deviations)
+and ``table.png`` (matplotlib, the ``[plot]`` extra).
 """
 from __future__ import annotations
 
@@ -394,31 +396,39 @@ def _read_json(path: Path) -> dict | None:
 class _Progress:
     """A Solver callback: at most every ``interval`` seconds, one line with the job, its iteration, the time
     per iteration measured in this run and the ETA of the job and of the whole reproduction (the jobs still to
-    do, assumed as long as this one per iteration)."""
+    do, assumed as long as this one per iteration); and the job's training time, kept in timing.json.
+
+    The training time counts only the iterations that lead to the final snapshot: a run resumed from snapshot N
+    goes on from the time recorded when N was written, so iterations that an interruption lost (after the last
+    snapshot, or a whole run whose snapshots are gone) are not counted twice."""
 
     def __init__(self, say: Callable[[str], None], job: Job, index: int, total: int, max_iter: int,
-                 later_iterations: int, interval: float = 60.0):
+                 later_iterations: int, resumed_from: int | None, interval: float = 60.0):
         self.say, self.job, self.index, self.total = say, job, index, total
         self.max_iter, self.later, self.interval = max_iter, later_iterations, interval
+        self.timing = _JobTiming(job, resumed_from)
         self._start: tuple[float, int] | None = None
         self._last = 0.0
 
     def finish(self) -> None:
-        """The training time since the last interval, at the end of a training run (whatever ended it)."""
+        """The training time so far, at the end of a training run (whatever ended it)."""
         if self._start is not None:
-            now = time.monotonic()
-            _add_training_seconds(self.job, now - self._last)
-            self._last = now
+            self.timing.write(time.monotonic() - self._start[0])
 
     def __call__(self, solver) -> None:
         now = time.monotonic()
-        if self._start is None:
+        if self._start is None:  # the prefix lock is held by now: the job's files are this run's
             self._start, self._last = (now, solver.iter), now
+            self.timing.write(0.0)
             return
+        snapshot = Path(f"{self.job.prefix}_iter_{solver.iter}.solverstate").is_file()
+        if snapshot:
+            self.timing.write(now - self._start[0], at_snapshot=solver.iter)
         if now - self._last < self.interval and solver.iter < self.max_iter:
             return
-        # The job's training time so far, kept as it goes: a run killed later loses at most an interval of it.
-        _add_training_seconds(self.job, now - self._last)
+        # Kept as it goes: a run killed later loses at most an interval of it.
+        if not snapshot:
+            self.timing.write(now - self._start[0])
         self._last = now
         started, first = self._start
         per_iteration = (now - started) / max(solver.iter - first, 1)
@@ -428,8 +438,39 @@ class _Progress:
                  f"reproduction's {duration((left + self.later) * per_iteration)}")
 
 
-def _train_job(settings: Settings, job: Job, solver_file: Path, progress: _Progress, say) -> None:
-    """Trains the job to its max_iter from its last snapshot (its training time added to timing.json)."""
+class _JobTiming:
+    """timing.json: ``training_seconds`` (the job's training time so far) and ``at_snapshot`` (that time when each
+    snapshot was written, by iteration)."""
+
+    def __init__(self, job: Job, resumed_from: int | None):
+        self.path = job.folder / "timing.json"
+        recorded = _read_json(self.path) or {}
+        at_snapshot = recorded.get("at_snapshot", {})
+        if resumed_from is None:
+            self.base, self.at_snapshot = 0.0, {}
+        else:
+            # A timing.json written before at_snapshot existed has only the total: the best figure there is.
+            self.base = at_snapshot.get(str(resumed_from), recorded.get("training_seconds", 0.0))
+            self.at_snapshot = {k: v for k, v in at_snapshot.items() if int(k) <= resumed_from}
+
+    def write(self, seconds_this_run: float, at_snapshot: int | None = None) -> None:
+        total = self.base + seconds_this_run
+        if at_snapshot is not None:
+            self.at_snapshot[str(at_snapshot)] = total
+        write_atomically(self.path, (json.dumps({"training_seconds": total, "at_snapshot": self.at_snapshot})
+                                     + "\n").encode())
+
+
+def _training_seconds(job: Job, max_iter: int) -> float:
+    """The training time of the job's final snapshot (timing.json's total where it has no entry for it)."""
+    timing = _read_json(job.folder / "timing.json") or {}
+    return timing.get("at_snapshot", {}).get(str(max_iter), timing.get("training_seconds", 0.0))
+
+
+def _train_job(settings: Settings, job: Job, solver_file: Path, progress_for: Callable[[int | None], _Progress],
+               say) -> None:
+    """Trains the job to its max_iter from its last snapshot, with ``progress_for(the snapshot's iteration or
+    None)`` as its callback (which keeps its training time in timing.json)."""
     from msfnet_caffe.solver import read_solver_parameter
     from msfnet_caffe.cli.train import SignalHandler, train
 
@@ -442,6 +483,7 @@ def _train_job(settings: Settings, job: Job, solver_file: Path, progress: _Progr
     say(f"{job.label}: training {'from iteration ' + str(last) if last else 'from the start'} to {max_iter} "
         f"({solver_file}; log {job.folder / 'train.log'})")
     signals = SignalHandler()
+    progress = progress_for(last)
     with open(job.folder / "train.log", "a", encoding="utf-8") as log:
         try:
             train(str(solver_file), snapshot=snapshot, gpu=settings.gpu, signals=signals, progress=False,
@@ -451,12 +493,6 @@ def _train_job(settings: Settings, job: Job, solver_file: Path, progress: _Progr
     if signals.stopped_by is not None:
         say(f"{job.label}: stopped by {signals.stopped_by.name} after its snapshot; re-run the same command to go on")
         raise ReproduceStopped(signals.stopped_by)
-
-
-def _add_training_seconds(job: Job, seconds: float) -> None:
-    path = job.folder / "timing.json"
-    total = (_read_json(path) or {}).get("training_seconds", 0.0) + seconds
-    write_atomically(path, (json.dumps({"training_seconds": total}) + "\n").encode())
 
 
 def _test_job(settings: Settings, job: Job, max_iter: int, machine: str) -> dict:
@@ -478,9 +514,8 @@ def _test_job(settings: Settings, job: Job, max_iter: int, machine: str) -> dict
                           total=total, out=text, csv_path=job.folder / "test.csv", progress=False)
     write_atomically(job.folder / "test.txt", text.getvalue().encode())
     mean = evaluation.accumulators[0].image_mean().all
-    timing = _read_json(job.folder / "timing.json") or {}
     result = {"row": job.row.name, "seed": job.seed, "iterations": max_iter,
-              "training_seconds": round(timing.get("training_seconds", 0.0), 1), "bad3": float(mean.bad[3.0]),
+              "training_seconds": round(_training_seconds(job, max_iter), 1), "bad3": float(mean.bad[3.0]),
               "epe": float(mean.epe), "pairs": total, "machine": machine,
               "finished": datetime.datetime.now().isoformat(sep=" ", timespec="seconds")}
     write_atomically(job.folder / RESULT, (json.dumps(result, indent=2) + "\n").encode())
@@ -680,9 +715,11 @@ def _run_jobs(settings: Settings, jobs: list[Job], machine: str, say) -> None:
         max_iter = read_solver_parameter(solver_file).params.max_iter
         # Every job has the same schedule: the later ones still to run, at this one's speed.
         later = max_iter * sum(1 for other in jobs[index:] if not (other.folder / RESULT).is_file())
-        progress = _Progress(say, job, index, len(jobs), max_iter, later)
+        def progress_for(resumed_from: int | None) -> _Progress:  # called in this iteration of the loop
+            return _Progress(say, job, index, len(jobs), max_iter, later, resumed_from)
+
         try:
-            _train_job(settings, job, solver_file, progress, say)
+            _train_job(settings, job, solver_file, progress_for, say)
         except SnapshotPrefixInUse:
             say(f"{job.label}: another reproduce process is running it; going on with the next job")
             continue
