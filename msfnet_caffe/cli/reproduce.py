@@ -400,7 +400,8 @@ class _Progress:
 
     The training time counts only the iterations that lead to the final snapshot: a run resumed from snapshot N
     goes on from the time recorded when N was written, so iterations that an interruption lost (after the last
-    snapshot, or a whole run whose snapshots are gone) are not counted twice."""
+    snapshot, or a whole run whose snapshots are gone) are not counted twice. Each run's time is counted from the
+    end of its first iteration (building the net and the first, warming-up iteration are left out)."""
 
     def __init__(self, say: Callable[[str], None], job: Job, index: int, total: int, max_iter: int,
                  later_iterations: int, resumed_from: int | None, interval: float = 60.0):
