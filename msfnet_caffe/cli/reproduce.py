@@ -627,17 +627,24 @@ def _plot(results: Sequence[dict], settings: Settings, path: Path) -> bool:
             mean, sd = _mean_sd(values)
             axis.bar(index - 0.2, getattr(ROWS[name], paper_key), 0.4, color="#9e9e9e",
                      label="paper (Scene Flow)" if index == 0 else None)
-            axis.bar(index + 0.2, mean, 0.4, yerr=sd or 0.0, color="#1f77b4", capsize=3,
-                     label=f"measured ({settings.scale} scale)" if index == 0 else None)
-        axis.set_xticks(range(len(names)), names, rotation=30, ha="right")
+            # An error bar only where there is a spread to show (one seed has none, not a spread of 0).
+            axis.bar(index + 0.2, mean, 0.4, yerr=sd, color="#1f77b4", capsize=3,
+                     label=f"measured ({settings.scale} scale; ± sd over seeds)" if index == 0 else None)
+        axis.set_xticks(range(len(names)), [_seeds_label(name, results, settings) for name in names], rotation=30,
+                        ha="right")
         axis.set_ylabel(label)
-        axis.legend(fontsize=8)
-    figure.tight_layout()
+    figure.legend(*axes[0].get_legend_handles_labels(), loc="upper center", ncol=2, fontsize=8, frameon=False)
+    figure.tight_layout(rect=(0, 0, 1, 0.93))
     buffer = io.BytesIO()
     figure.savefig(buffer, format="png", dpi=110)
     plt.close(figure)
     write_atomically(path, buffer.getvalue())
     return True
+
+
+def _seeds_label(name: str, results: Sequence[dict], settings: Settings) -> str:
+    done, asked = sum(1 for r in results if r["row"] == name), settings.seeds[name]
+    return name if done == asked == 1 else f"{name} ({done} of {asked} seeds)"
 
 
 def _write_tables(settings: Settings, say) -> list[dict]:
