@@ -216,7 +216,6 @@ def test_the_training_time_counts_only_the_iterations_that_led_to_the_final_snap
     run(None, 3)  # iterations 1-3 (the first one warms up uncounted); snapshot 2 at 10 s; killed after 3, at 20 s
     assert timing() == {"training_seconds": 20.0, "at_snapshot": {"2": 10.0}}
     # Resumed from snapshot 2: iteration 3's lost 10 s are not counted, only what led to snapshot 4.
-    Path(f"{job.prefix}_iter_4.solverstate").unlink(missing_ok=True)
     run(2, 2)
     assert timing() == {"training_seconds": 20.0, "at_snapshot": {"2": 10.0, "4": 20.0}}
     assert reproduce._training_seconds(job, 4) == 20.0

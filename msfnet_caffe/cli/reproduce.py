@@ -723,6 +723,7 @@ def _run_jobs(settings: Settings, jobs: list[Job], machine: str, say) -> None:
         max_iter = read_solver_parameter(solver_file).params.max_iter
         # Every job has the same schedule: the later ones still to run, at this one's speed.
         later = max_iter * sum(1 for other in jobs[index:] if not (other.folder / RESULT).is_file())
+
         def progress_for(resumed_from: int | None) -> _Progress:  # called in this iteration of the loop
             return _Progress(say, job, index, len(jobs), max_iter, later, resumed_from)
 
