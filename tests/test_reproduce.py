@@ -174,7 +174,7 @@ def test_the_table_says_which_orderings_hold_and_by_how_many_seed_deviations(tmp
 
     def result(row, seed, bad3, epe):
         return {"row": row, "seed": seed, "iterations": 2500, "training_seconds": 1.0, "bad3": bad3, "epe": epe,
-                "pairs": 40, "machine": "m", "finished": "t"}
+                "pairs": 40, "machine": "m1; load average 0.5" if seed == 1 else "m2", "finished": "t"}
 
     results = [result("msfnet", 1, 9.0, 1.5), result("msfnet", 2, 10.0, 1.6), result("msfnet", 3, 11.0, 1.7),
                result("no_guidance", 1, 12.0, 1.4), result("dispnetc", 1, 8.0, 1.9)]
@@ -186,6 +186,9 @@ def test_the_table_says_which_orderings_hold_and_by_how_many_seed_deviations(tmp
     assert "holds (+2, +2.0 seed sd) | does not hold (-0.2, -2.0 seed sd)" in claims[CLAIMS[0].words]
     assert "does not hold (-2, -2.0 seed sd) | holds (+0.3, +3.0 seed sd)" in claims["DispNetC above MSFNet"]
     assert len(claims) == 2  # only the claims whose rows were run
+    assert table.endswith("Machines, as each run measured its own at its start:\n"
+                          "- msfnet seed 1, no_guidance seed 1, dispnetc seed 1: m1; load average 0.5\n"
+                          "- msfnet seed 2, msfnet seed 3: m2\n")
 
 
 def test_the_training_time_counts_only_the_iterations_that_led_to_the_final_snapshot(tmp_path, monkeypatch):

@@ -596,8 +596,13 @@ def summarise(results: Sequence[dict], settings: Settings) -> tuple[str, str]:
         paper = (f"{ROWS[claim.worse].paper_bad3:.2f} > {ROWS[claim.better].paper_bad3:.2f} %")
         lines.append(f"| {claim.table} | {claim.words}: {ROWS[claim.worse].description} > "
                      f"{ROWS[claim.better].description} | {paper} | {cells[0]} | {cells[1]} |")
-    machines = sorted({r["machine"] for r in results})
-    lines += ["", "Machines: " + ("; ".join(machines) if machines else "none yet") + ".", ""]
+    # One line per machine (a machine's line has semicolons of its own, so they are not run together), with the
+    # jobs measured on it: the load average in the line tells a job that shared its machine.
+    jobs_on: dict[str, list[str]] = {}
+    for result in results:
+        jobs_on.setdefault(result["machine"], []).append(f"{result['row']} seed {result['seed']}")
+    lines += ["", "Machines, as each run measured its own at its start:" if jobs_on else "Machines: none yet."]
+    lines += [f"- {', '.join(jobs)}: {machine}" for machine, jobs in sorted(jobs_on.items())] + [""]
     return rows_csv.getvalue(), "\n".join(lines)
 
 
