@@ -200,7 +200,7 @@ def test_the_training_time_counts_only_the_iterations_that_led_to_the_final_snap
         iter = 0
 
     def run(resumed_from, iterations, snapshot_every=2, seconds_each=10.0):
-        progress = reproduce._Progress(lambda line: None, job, 1, 1, 4, 0, resumed_from)
+        progress = reproduce._Progress(lambda line: None, job, 1, 1, 4, [], resumed_from)
         solver = Solver()
         solver.iter = resumed_from or 0
         for _ in range(iterations):
@@ -222,3 +222,33 @@ def test_the_training_time_counts_only_the_iterations_that_led_to_the_final_snap
     run(2, 2)
     assert timing() == {"training_seconds": 20.0, "at_snapshot": {"2": 10.0, "4": 20.0}}
     assert reproduce._training_seconds(job, 4) == 20.0
+
+
+def test_the_eta_takes_a_later_job_as_long_as_its_rows_finished_seeds(tmp_path, monkeypatch):
+    msfnet, dispnetc = (reproduce.Job(ROWS[name], 2, tmp_path / name) for name in ("msfnet", "dispnetc"))
+    settings = Settings("cpu", tmp_path, ["msfnet", "dispnetc"], {"msfnet": 2, "dispnetc": 2}, "data/synthetic")
+    for name, seconds in (("msfnet", 300.0), ("dispnetc", 100.0)):
+        folder = tmp_path / name / "seed1"
+        folder.mkdir(parents=True)
+        (folder / reproduce.RESULT).write_text(json.dumps({"training_seconds": seconds, "iterations": 100}))
+    measured = reproduce._seconds_per_iteration(settings, settings.jobs())
+    assert measured == {"msfnet": 3.0, "dispnetc": 1.0}
+
+    clock, lines = [0.0], []
+    monkeypatch.setattr(reproduce.time, "monotonic", lambda: clock[0])
+    # This job (seed 2 of a row not measured: 10 s per iteration), then one of each measured row and one not measured.
+    job = reproduce.Job(ROWS["1stack"], 2, tmp_path / "1stack")
+    job.folder.mkdir()
+    later = [(100, measured["msfnet"]), (100, measured["dispnetc"]), (100, None)]
+    progress = reproduce._Progress(lines.append, job, 1, 4, 100, later, None, interval=0.0)
+
+    class Solver:
+        iter = 0
+
+    solver = Solver()
+    for _ in range(11):
+        progress(solver)
+        clock[0] += 10.0
+        solver.iter += 1
+    # 90 iterations left here at 10 s (900 s), then 300 + 100 + 1000 s: 2300 s in all.
+    assert lines[-1].endswith("10.00 s per iteration; this job's ETA 0:15:00, the reproduction's 0:38:20")

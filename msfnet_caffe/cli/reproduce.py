@@ -395,8 +395,9 @@ def _read_json(path: Path) -> dict | None:
 
 class _Progress:
     """A Solver callback: at most every ``interval`` seconds, one line with the job, its iteration, the time
-    per iteration measured in this run and the ETA of the job and of the whole reproduction (the jobs still to
-    do, assumed as long as this one per iteration); and the job's training time, kept in timing.json.
+    per iteration measured in this run and the ETA of the job and of the whole reproduction; and the job's training
+    time, kept in timing.json. ``later_jobs`` are the jobs still to do after this one, each (its iterations, its
+    row's measured seconds per iteration, or None for a row not measured yet, taken as long as this one).
 
     The training time counts only the iterations that lead to the final snapshot: a run resumed from snapshot N
     goes on from the time recorded when N was written, so iterations that an interruption lost (after the last
@@ -404,9 +405,9 @@ class _Progress:
     end of its first iteration (building the net and the first, warming-up iteration are left out)."""
 
     def __init__(self, say: Callable[[str], None], job: Job, index: int, total: int, max_iter: int,
-                 later_iterations: int, resumed_from: int | None, interval: float = 60.0):
+                 later_jobs: Sequence[tuple[int, float | None]], resumed_from: int | None, interval: float = 60.0):
         self.say, self.job, self.index, self.total = say, job, index, total
-        self.max_iter, self.later, self.interval = max_iter, later_iterations, interval
+        self.max_iter, self.later, self.interval = max_iter, list(later_jobs), interval
         self.timing = _JobTiming(job, resumed_from)
         self._start: tuple[float, int] | None = None
         self._last = 0.0
@@ -434,9 +435,11 @@ class _Progress:
         started, first = self._start
         per_iteration = (now - started) / max(solver.iter - first, 1)
         left = self.max_iter - solver.iter
+        later = sum(iterations * (measured if measured is not None else per_iteration)
+                    for iterations, measured in self.later)
         self.say(f"{self.job.label} (job {self.index} of {self.total}): iteration {solver.iter} of {self.max_iter}, "
                  f"{per_iteration:.2f} s per iteration; this job's ETA {duration(left * per_iteration)}, the "
-                 f"reproduction's {duration((left + self.later) * per_iteration)}")
+                 f"reproduction's {duration(left * per_iteration + later)}")
 
 
 class _JobTiming:
@@ -726,8 +729,11 @@ def _run_jobs(settings: Settings, jobs: list[Job], machine: str, say) -> None:
             continue
         solver_file = _write_job_files(settings, job)
         max_iter = read_solver_parameter(solver_file).params.max_iter
-        # Every job has the same schedule: the later ones still to run, at this one's speed.
-        later = max_iter * sum(1 for other in jobs[index:] if not (other.folder / RESULT).is_file())
+        # Every job has the same schedule; a later one takes as long per iteration as its row's finished seeds did
+        # (the rows differ: DispNetC's iteration is about half of MSFNet's), a row not measured yet as this one.
+        measured = _seconds_per_iteration(settings, jobs)
+        later = [(max_iter, measured.get(other.row.name)) for other in jobs[index:]
+                 if not (other.folder / RESULT).is_file()]
 
         def progress_for(resumed_from: int | None) -> _Progress:  # called in this iteration of the loop
             return _Progress(say, job, index, len(jobs), max_iter, later, resumed_from)
@@ -742,6 +748,16 @@ def _run_jobs(settings: Settings, jobs: list[Job], machine: str, say) -> None:
         say(f"{job.label}: > 3 px {result['bad3']:.2f} %, EPE {result['epe']:.3f} px ({result['pairs']} pairs; "
             f"the paper's row: {job.row.paper_bad3:.2f} %, {job.row.paper_epe:.2f} px)")
         _write_tables(settings, say)
+
+
+def _seconds_per_iteration(settings: Settings, jobs: Sequence[Job]) -> dict[str, float]:
+    """Each row's mean training seconds per iteration over its finished jobs."""
+    measured: dict[str, list[float]] = {}
+    for job in jobs:
+        result = _read_json(job.folder / RESULT)
+        if result is not None and result.get("training_seconds") and result.get("iterations"):
+            measured.setdefault(job.row.name, []).append(result["training_seconds"] / result["iterations"])
+    return {name: statistics.fmean(values) for name, values in measured.items()}
 
 
 def _one_process_per_device(settings: Settings, say) -> list[dict]:
