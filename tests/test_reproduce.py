@@ -231,7 +231,7 @@ def test_the_eta_takes_a_later_job_as_long_as_its_rows_finished_seeds(tmp_path, 
         folder = tmp_path / name / "seed1"
         folder.mkdir(parents=True)
         (folder / reproduce.RESULT).write_text(json.dumps({"training_seconds": seconds, "iterations": 100}))
-    measured = reproduce._seconds_per_iteration(settings, settings.jobs())
+    measured = reproduce._seconds_per_iteration(settings.jobs())
     assert measured == {"msfnet": 3.0, "dispnetc": 1.0}
 
     clock, lines = [0.0], []

@@ -731,7 +731,7 @@ def _run_jobs(settings: Settings, jobs: list[Job], machine: str, say) -> None:
         max_iter = read_solver_parameter(solver_file).params.max_iter
         # Every job has the same schedule; a later one takes as long per iteration as its row's finished seeds did
         # (the rows differ: DispNetC's iteration is about half of MSFNet's), a row not measured yet as this one.
-        measured = _seconds_per_iteration(settings, jobs)
+        measured = _seconds_per_iteration(jobs)
         later = [(max_iter, measured.get(other.row.name)) for other in jobs[index:]
                  if not (other.folder / RESULT).is_file()]
 
@@ -750,7 +750,7 @@ def _run_jobs(settings: Settings, jobs: list[Job], machine: str, say) -> None:
         _write_tables(settings, say)
 
 
-def _seconds_per_iteration(settings: Settings, jobs: Sequence[Job]) -> dict[str, float]:
+def _seconds_per_iteration(jobs: Sequence[Job]) -> dict[str, float]:
     """Each row's mean training seconds per iteration over its finished jobs."""
     measured: dict[str, list[float]] = {}
     for job in jobs:
