@@ -225,7 +225,6 @@ def test_the_training_time_counts_only_the_iterations_that_led_to_the_final_snap
 
 
 def test_the_eta_takes_a_later_job_as_long_as_its_rows_finished_seeds(tmp_path, monkeypatch):
-    msfnet, dispnetc = (reproduce.Job(ROWS[name], 2, tmp_path / name) for name in ("msfnet", "dispnetc"))
     settings = Settings("cpu", tmp_path, ["msfnet", "dispnetc"], {"msfnet": 2, "dispnetc": 2}, "data/synthetic")
     for name, seconds in (("msfnet", 300.0), ("dispnetc", 100.0)):
         folder = tmp_path / name / "seed1"
