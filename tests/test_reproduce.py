@@ -64,6 +64,9 @@ def test_a_tiny_reproduction_writes_its_table_results_and_figure(uninterrupted):
     train = (job / "train.prototxt").read_text()
     assert "seed: 1" in train and "num_workers: 0" in train and "crop_height: 128" in train
     assert "Optimization Done." in (job / "train.log").read_text()
+    # Snapshots every iteration; once tested, the job keeps only the final one (the one its test read).
+    assert sorted(path.name for path in job.glob("snap_iter_*")) == [
+        "snap_iter_4.caffemodel", "snap_iter_4.resume.json", "snap_iter_4.solverstate"]
     assert (job / "test.txt").read_text().startswith("Testing msfnet_1stack_deploy on 2 image(s) of synthetic TEST")
 
 
@@ -91,6 +94,29 @@ def test_an_interrupted_reproduction_goes_on_to_the_same_figures(tiny_set, unint
     assert "dispnetc seed 1: training" not in stderr  # a finished job is not trained again
     assert "1stack seed 1: training from iteration 2 to 4" in stderr
     assert figures(out) == figures(uninterrupted)
+
+
+def test_a_tested_job_keeps_its_final_snapshot_and_other_files(tmp_path):
+    job = reproduce.Job(ROWS["msfnet"], 1, tmp_path)
+    names = ["snap_iter_2.caffemodel", "snap_iter_2.solverstate", "snap_iter_10.caffemodel", "snap_iter_10.solverstate",
+             "snap_iter_10.resume.json", "snap.lock", "snap_iter_best.caffemodel", "train.log"]
+    for name in names:
+        (tmp_path / name).write_bytes(b"x" * 1000)
+    said = []
+    reproduce._remove_earlier_snapshots(job, 10, said.append)  # 2 < 10 as numbers, not as text
+    assert sorted(path.name for path in tmp_path.iterdir()) == sorted(names[2:])
+    assert said == ["msfnet seed 1: removed 2 files of earlier snapshots (0.0 GB; --keep-snapshots keeps them)"]
+
+
+def test_keep_snapshots_reaches_the_reproduction_and_each_device_process(tmp_path, monkeypatch):
+    asked = {}
+    monkeypatch.setattr(reproduce, "reproduce", lambda **kwargs: asked.update(kwargs) or [])
+    assert main(["reproduce", "--scale", "cpu", "--out", str(tmp_path), "--keep-snapshots"]) == 0
+    assert asked["keep_snapshots"] is True
+    assert main(["reproduce", "--scale", "cpu", "--out", str(tmp_path)]) == 0
+    assert asked["keep_snapshots"] is False
+    settings = Settings("cpu", tmp_path, ["msfnet"], {"msfnet": 1}, "data/synthetic", keep_snapshots=True)
+    assert settings.command_line("0")[-1] == "--keep-snapshots" and "keep_snapshots" not in settings.manifest()
 
 
 def wait_for_file(path: Path, run: Command, timeout: float = 180) -> None:

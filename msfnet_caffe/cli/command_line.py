@@ -282,7 +282,8 @@ def _cmd_reproduce(args: argparse.Namespace, out) -> int:
     try:
         reproduce(scale=args.scale, out=args.out, rows=args.rows.split(",") if args.rows else None, seeds=args.seeds,
                   root=args.root, train_list=args.train_list, test_list=args.test_list, iterations=args.iterations,
-                  test_pairs=args.test_pairs, workers=args.workers, gpu=args.gpu)
+                  test_pairs=args.test_pairs, workers=args.workers, gpu=args.gpu,
+                  keep_snapshots=args.keep_snapshots)
     except ReproduceStopped as stopped:
         return 128 + stopped.signum
     return 0
@@ -319,6 +320,8 @@ def _add_reproduce_command(commands) -> None:
     command.add_argument("--gpu", metavar="N|all|cpu",
                          help="device: a CUDA id, all (one process per device, the jobs side by side) or cpu "
                               "(default: the solvers' solver_mode, the CPU at the cpu scale)")
+    command.add_argument("--keep-snapshots", action="store_true",
+                         help="keep every snapshot of a tested job (Caffe's habit); default: only its final one")
     command.set_defaults(run=_cmd_reproduce)
 
 

@@ -7,7 +7,8 @@ training StereoData's ``seed`` (its order and crops). Each (row, seed) is a *job
 ``DIR/<row>/seed<s>/`` holding what ran and what came of it:
 
 - ``solver.prototxt`` and ``train.prototxt``: the files the job trains with, for a reader to open;
-- ``snap_iter_<N>.*``: the solver's snapshots; ``train.log``: its log, Caffe's lines, every run's appended;
+- ``snap_iter_<N>.*``: the solver's snapshots (once the job is tested, its final one only, unless
+  ``keep_snapshots``: ``--keep-snapshots``); ``train.log``: its log, Caffe's lines, every run's appended;
   ``timing.json``: the training time so far and when each snapshot was written;
 - ``test.txt`` / ``test.csv``: ``msfnet-caffe test``'s table of the final snapshot on the held-out split, with
   the row's deploy net from ``prototxt/``; ``result.json``: the job's figures, written last.
@@ -200,7 +201,7 @@ class Job:
 
 @dataclasses.dataclass
 class Settings:
-    """What a reproduction asks (the manifest holds all but ``gpu``, ``progress`` and ``out``)."""
+    """What a reproduction asks (the manifest holds all but ``gpu``, ``keep_snapshots`` and ``out``)."""
 
     scale: str
     out: Path
@@ -213,6 +214,7 @@ class Settings:
     test_pairs: int | None = None
     workers: int | None = None
     gpu: str | None = None
+    keep_snapshots: bool = False
 
     def manifest(self) -> dict:
         # Paths as given (relative to the current directory, as Caffe's), so that a checkout elsewhere resumes;
@@ -233,7 +235,7 @@ class Settings:
                               ("--workers", self.workers)):
             if value is not None:
                 args += [option, str(value)]
-        return args
+        return args + (["--keep-snapshots"] if self.keep_snapshots else [])
 
     def jobs(self) -> list[Job]:
         """Seed 1 of every row first, then seed 2 of the rows that have it, ...: every row is measured once
@@ -677,7 +679,7 @@ def _say_to(stream: TextIO) -> Callable[[str], None]:
 def reproduce(*, scale: str, out: str | os.PathLike, rows: Sequence[str] | None = None, seeds: str = "1",
               root: str | None = None, train_list: str | None = None, test_list: str | None = None,
               iterations: int | None = None, test_pairs: int | None = None, workers: int | None = None,
-              gpu: str | None = None, stream: TextIO | None = None) -> list[dict]:
+              gpu: str | None = None, keep_snapshots: bool = False, stream: TextIO | None = None) -> list[dict]:
     """Runs (or continues) the reproduction into ``out`` (see the module docstring); the finished jobs'
     results. Raises :class:`ReproduceStopped` when a signal stopped it."""
     from msfnet_caffe.cli.timing import describe_machine
@@ -697,7 +699,8 @@ def reproduce(*, scale: str, out: str | os.PathLike, rows: Sequence[str] | None 
                         root or ("data/synthetic" if scale == "cpu" else "data/FlyingThings3D"),
                         train_list=(train_list or "data/sceneflow_train.txt") if scale == "paper" else None,
                         test_list=(test_list or "data/sceneflow_test.txt") if scale == "paper" else None,
-                        iterations=iterations, test_pairs=test_pairs, workers=workers, gpu=gpu)
+                        iterations=iterations, test_pairs=test_pairs, workers=workers, gpu=gpu,
+                        keep_snapshots=keep_snapshots)
     if scale == "cpu" and (train_list or test_list):
         raise UsageError("--train-list / --test-list are Scene Flow's (--scale paper); the CPU scale reads the "
                          "synthetic set's TRAIN and TEST splits")
@@ -747,7 +750,26 @@ def _run_jobs(settings: Settings, jobs: list[Job], machine: str, say) -> None:
         result = _test_job(settings, job, max_iter, machine)
         say(f"{job.label}: > 3 px {result['bad3']:.2f} %, EPE {result['epe']:.3f} px ({result['pairs']} pairs; "
             f"the paper's row: {job.row.paper_bad3:.2f} %, {job.row.paper_epe:.2f} px)")
+        if not settings.keep_snapshots:
+            _remove_earlier_snapshots(job, max_iter, say)
         _write_tables(settings, say)
+
+
+def _remove_earlier_snapshots(job: Job, max_iter: int, say) -> None:
+    """Removes a tested job's snapshots before its final one (each about 0.6 GB for MSFNet: a whole CPU-scale run
+    kept ~80 GB); the final one, which the test read and a resumed run starts from, stays."""
+    def iteration(path: Path) -> int | None:  # snap_iter_<N>.caffemodel, .solverstate, .resume.json
+        number = path.name.split(".")[0][len("snap_iter_"):]
+        return int(number) if number.isdigit() else None
+
+    earlier = [path for path in job.folder.glob("snap_iter_*.*")
+               if (number := iteration(path)) is not None and number < max_iter]
+    size = sum(path.stat().st_size for path in earlier)
+    for path in earlier:
+        path.unlink()
+    if earlier:
+        say(f"{job.label}: removed {len(earlier)} files of earlier snapshots ({size / 1e9:.1f} GB; "
+            f"--keep-snapshots keeps them)")
 
 
 def _seconds_per_iteration(jobs: Sequence[Job]) -> dict[str, float]:
