@@ -13,6 +13,7 @@ import signal
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from subprocess_helpers import Command
 
@@ -58,6 +59,9 @@ def test_a_tiny_reproduction_writes_its_table_results_and_figure(uninterrupted):
     table = (uninterrupted / "table.md").read_text()
     assert "| DispNetC (quoted) | Table 5 | 9.67 | 1.84 |" in table and "| one stack | Table 4 | 5.38 | 1.63 |" in table
     assert (uninterrupted / "table.png").read_bytes().startswith(b"\x89PNG")
+    baseline = json.loads((uninterrupted / "constant.json").read_text())
+    assert baseline["training_frames"] == 4 and baseline["pairs"] == 2 and 0 < baseline["disparity"] <= 32
+    assert 0 < baseline["epe"] and f"| constant baseline: every pixel {baseline['disparity']:.2f} px" in table
     job = uninterrupted / "1stack" / "seed1"
     solver = parse_file(job / "solver.prototxt")
     assert (solver["max_iter"], solver["random_seed"], solver["type"]) == (4, 1, "Adam")
@@ -106,6 +110,21 @@ def test_a_tested_job_keeps_its_final_snapshot_and_other_files(tmp_path):
     reproduce._remove_earlier_snapshots(job, 10, said.append)  # 2 < 10 as numbers, not as text
     assert sorted(path.name for path in tmp_path.iterdir()) == sorted(names[2:])
     assert said == ["msfnet seed 1: removed 2 files of earlier snapshots (0.0 GB; --keep-snapshots keeps them)"]
+
+
+def test_the_constant_baseline_is_the_median_training_disparity_scored_as_the_rows(tiny_set, tmp_path):
+    from msfnet_caffe.data.datasets import SyntheticStereo
+
+    settings = Settings("cpu", tmp_path, ["msfnet"], {"msfnet": 1}, str(tiny_set))
+    baseline = reproduce._constant_baseline(settings, lambda text: None)
+    truths = [SyntheticStereo(tiny_set, split=split).get(index)["disparity"].numpy()[0]
+              for split, count in (("TRAIN", 4), ("TEST", 2)) for index in range(count)]
+    median = np.median(np.concatenate([truth[::2, ::2].ravel() for truth in truths[:4]]))
+    assert baseline["disparity"] == pytest.approx(median, abs=1e-4)
+    errors = [np.abs(truth - baseline["disparity"]) for truth in truths[4:]]  # every pixel of a synthetic frame
+    assert baseline["epe"] == pytest.approx(np.mean([error.mean() for error in errors]), rel=1e-5)
+    assert baseline["bad3"] == pytest.approx(np.mean([(error > 3).mean() * 100 for error in errors]), rel=1e-5)
+    assert reproduce._constant_baseline(settings, None) == baseline  # computed once, then read
 
 
 def test_keep_snapshots_reaches_the_reproduction_and_each_device_process(tmp_path, monkeypatch):

@@ -41,7 +41,9 @@ the machine; the training seconds are those of the iterations that led to the fi
 goes on from the time recorded with its snapshot, so work an interruption lost is not counted), ``table.md``
 (the paper's layout: the paper's figures beside the measured mean ± sd over seeds, then for every ordering of
 errors the paper claims whether the measured means order the same way, and by how many seed standard deviations)
-and ``table.png`` (matplotlib, the ``[plot]`` extra).
+and ``table.png`` (matplotlib, the ``[plot]`` extra). Both show the *constant baseline* (``constant.json``,
+computed once before the first job): the held-out figures of one disparity everywhere, the training set's median
+ground truth, the constant that minimises the rows' L1 loss; a row near it has not learned to match.
 """
 from __future__ import annotations
 
@@ -61,6 +63,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TextIO
 
+import numpy as np
+
 from msfnet_caffe.files.atomic import write_atomically
 from msfnet_caffe.errors import MissingFileError, MsfnetCaffeError, UsageError
 from msfnet_caffe.runtime.progress import duration, erase_line
@@ -72,6 +76,8 @@ PROTOTXT = Path(__file__).resolve().parents[2] / "prototxt"
 MANIFEST = "manifest.json"
 MANIFEST_FORMAT = "msfnet-caffe reproduce manifest"
 RESULT = "result.json"
+CONSTANT = "constant.json"
+BASELINE_FRAMES = 500  # training frames whose median ground truth is the constant baseline's disparity
 
 
 @dataclasses.dataclass(frozen=True)
@@ -501,12 +507,10 @@ def _train_job(settings: Settings, job: Job, solver_file: Path, progress_for: Ca
         raise ReproduceStopped(signals.stopped_by)
 
 
-def _test_job(settings: Settings, job: Job, max_iter: int, machine: str) -> dict:
-    """``msfnet-caffe test`` of the job's final snapshot on the held-out split; its result.json."""
-    from msfnet_caffe.cli.evaluate import SceneFlowProtocol, dataset_samples, evaluate, open_dataset
-    from msfnet_caffe.cli.predict import NetMethod
+def _held_out(settings: Settings):
+    """(the opened held-out set, the protocol, the number of pairs tested) of every job's test."""
+    from msfnet_caffe.cli.evaluate import SceneFlowProtocol, open_dataset
 
-    weights = f"{job.prefix}_iter_{max_iter}.caffemodel"
     if settings.scale == "cpu":
         opened = open_dataset("synthetic", settings.root, split="TEST")
         protocol = SceneFlowProtocol(max_disparity=None)  # every pixel with ground truth (the demo's measure)
@@ -514,6 +518,16 @@ def _test_job(settings: Settings, job: Job, max_iter: int, machine: str) -> dict
         opened = open_dataset("sceneflow", settings.root, list_file=settings.test_list)
         protocol = SceneFlowProtocol()
     total = len(opened.dataset) if settings.test_pairs is None else min(settings.test_pairs, len(opened.dataset))
+    return opened, protocol, total
+
+
+def _test_job(settings: Settings, job: Job, max_iter: int, machine: str) -> dict:
+    """``msfnet-caffe test`` of the job's final snapshot on the held-out split; its result.json."""
+    from msfnet_caffe.cli.evaluate import dataset_samples, evaluate
+    from msfnet_caffe.cli.predict import NetMethod
+
+    weights = f"{job.prefix}_iter_{max_iter}.caffemodel"
+    opened, protocol, total = _held_out(settings)
     method = NetMethod(PROTOTXT / job.row.deploy, weights, device=_device(settings))
     text = io.StringIO()
     evaluation = evaluate(dataset_samples(opened.dataset, total), [method], protocol, title=opened.description,
@@ -526,6 +540,52 @@ def _test_job(settings: Settings, job: Job, max_iter: int, machine: str) -> dict
               "finished": datetime.datetime.now().isoformat(sep=" ", timespec="seconds")}
     write_atomically(job.folder / RESULT, (json.dumps(result, indent=2) + "\n").encode())
     return result
+
+
+class _ConstantMethod:
+    """Every pixel one disparity: the constant baseline's "method" (a DisparityMethod)."""
+
+    name = "constant"
+
+    def __init__(self, disparity: float):
+        self.disparity = disparity
+        self.label = f"constant {disparity:.2f} px"
+
+    def predict(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        return np.full(left.shape[:2], self.disparity, dtype=np.float32)
+
+
+def _constant_baseline(settings: Settings, say) -> dict:
+    """DIR/constant.json, computed once: the held-out figures of predicting, everywhere, the median of the training
+    set's ground truth (the pixels the test counts, in up to BASELINE_FRAMES evenly spaced frames, every second
+    pixel each way). The median is the constant that minimises the L1 loss every row trains with, so it is what a
+    net that has not learned to match tends to: a row near it has learned little more."""
+    from msfnet_caffe.cli.evaluate import dataset_samples, evaluate, open_dataset
+    from msfnet_caffe.metrics import valid_ground_truth
+
+    path = settings.out / CONSTANT
+    if (found := _read_json(path)) is not None:
+        return found
+    opened, protocol, total = _held_out(settings)
+    if settings.scale == "cpu":
+        training = open_dataset("synthetic", settings.root, split="TRAIN").dataset
+    else:
+        training = open_dataset("sceneflow", settings.root, list_file=settings.train_list).dataset
+    frames = sorted({index * len(training) // BASELINE_FRAMES for index in range(BASELINE_FRAMES)}
+                    if len(training) > BASELINE_FRAMES else range(len(training)))
+    say(f"the constant baseline: the median ground truth of {len(frames)} training frames, tested on {total} pairs")
+    values = []
+    for index in frames:
+        truth = training.get(index)["disparity"].numpy()[0, ::2, ::2]
+        values.append(truth[valid_ground_truth(truth[None], protocol.max_disparity)[0]])
+    median = float(np.median(np.concatenate(values)))
+    evaluation = evaluate(dataset_samples(opened.dataset, total), [_ConstantMethod(median)], protocol,
+                          title=opened.description, total=total, out=io.StringIO(), progress=False)
+    mean = evaluation.accumulators[0].image_mean().all
+    baseline = {"disparity": round(median, 4), "training_frames": len(frames), "bad3": float(mean.bad[3.0]),
+                "epe": float(mean.epe), "pairs": total}
+    write_atomically(path, (json.dumps(baseline, indent=2) + "\n").encode())
+    return baseline
 
 
 def _device(settings: Settings):
@@ -549,8 +609,8 @@ def _mean_sd(values: Sequence[float]) -> tuple[float, float | None]:
     return statistics.fmean(values), statistics.stdev(values) if len(values) > 1 else None
 
 
-def summarise(results: Sequence[dict], settings: Settings) -> tuple[str, str]:
-    """(results.csv, table.md) of the finished jobs' results."""
+def summarise(results: Sequence[dict], settings: Settings, baseline: dict | None = None) -> tuple[str, str]:
+    """(results.csv, table.md) of the finished jobs' results, with the constant baseline's line when given."""
     rows_csv = io.StringIO()
     writer = csv.DictWriter(rows_csv, RESULT_COLUMNS, lineterminator="\n")
     writer.writeheader()
@@ -579,6 +639,11 @@ def summarise(results: Sequence[dict], settings: Settings) -> tuple[str, str]:
         lines.append(f"| {row.description} | {row.table} | {row.paper_bad3:.2f} | {row.paper_epe:.2f} | "
                      f"{_with_sd(bad3, bad3_sd, 2)} | {_with_sd(epe, epe_sd, 3)} | {len(done)} of "
                      f"{settings.seeds[name]} | {', '.join(sorted({str(r['iterations']) for r in done}))} |")
+    if baseline is not None:
+        lines.append(f"| constant baseline: every pixel {baseline['disparity']:.2f} px, the training set's median "
+                     f"ground truth | | | | {baseline['bad3']:.2f} | {baseline['epe']:.3f} | | |")
+        lines += ["", "The constant baseline predicts no matching at all; it is the constant that minimises the rows' "
+                      "L1 loss, so a row near it has learned little more than that."]
     unit = None
     if spreads:  # the pooled seed standard deviation of the rows run with several seeds
         unit = tuple(math.sqrt(statistics.fmean(sd[i] ** 2 for sd in spreads)) for i in range(2))
@@ -622,7 +687,7 @@ def _schedule_words(schedule: dict) -> str:
             f"{CPU_BATCH}, {CPU_CROP[0]} x {CPU_CROP[1]} random crops")
 
 
-def _plot(results: Sequence[dict], settings: Settings, path: Path) -> bool:
+def _plot(results: Sequence[dict], settings: Settings, path: Path, baseline: dict | None) -> bool:
     from msfnet_caffe.cli.demo import _pyplot
 
     plt = _pyplot()
@@ -640,10 +705,14 @@ def _plot(results: Sequence[dict], settings: Settings, path: Path) -> bool:
             # An error bar only where there is a spread to show (one seed has none, not a spread of 0).
             axis.bar(index + 0.2, mean, 0.4, yerr=sd, color="#1f77b4", capsize=3,
                      label=f"measured ({settings.scale} scale; ± sd over seeds)" if index == 0 else None)
+        if baseline is not None:
+            axis.axhline(baseline[key], color="#d62728", linestyle="--", linewidth=1,
+                         label="constant baseline (no matching)")
+            axis.set_ylim(top=max(axis.get_ylim()[1], 1.08 * baseline[key]))
         axis.set_xticks(range(len(names)), [_seeds_label(name, results, settings) for name in names], rotation=30,
                         ha="right")
         axis.set_ylabel(label)
-    figure.legend(*axes[0].get_legend_handles_labels(), loc="upper center", ncol=2, fontsize=8, frameon=False)
+    figure.legend(*axes[0].get_legend_handles_labels(), loc="upper center", ncol=3, fontsize=8, frameon=False)
     figure.tight_layout(rect=(0, 0, 1, 0.93))
     buffer = io.BytesIO()
     figure.savefig(buffer, format="png", dpi=110)
@@ -659,10 +728,11 @@ def _seeds_label(name: str, results: Sequence[dict], settings: Settings) -> str:
 
 def _write_tables(settings: Settings, say) -> list[dict]:
     results = [result for job in settings.jobs() if (result := _read_json(job.folder / RESULT)) is not None]
-    rows_csv, table = summarise(results, settings)
+    baseline = _read_json(settings.out / CONSTANT)
+    rows_csv, table = summarise(results, settings, baseline)
     write_atomically(settings.out / "results.csv", rows_csv.encode())
     write_atomically(settings.out / "table.md", table.encode())
-    if results and not _plot(results, settings, settings.out / "table.png"):
+    if results and not _plot(results, settings, settings.out / "table.png", baseline):
         say("no table.png: it needs matplotlib (pip install 'msfnet-caffe[plot]')")
     return results
 
@@ -706,16 +776,19 @@ def reproduce(*, scale: str, out: str | os.PathLike, rows: Sequence[str] | None 
                          "synthetic set's TRAIN and TEST splits")
     _check_inputs(settings)
     _check_manifest(settings)
-    if gpu == "all":
-        return _one_process_per_device(settings, say)
-    if scale == "cpu":
-        _ensure_synthetic(settings, say)
-    jobs = settings.jobs()
-    say(f"{len(jobs)} jobs ({', '.join(f'{n} x{settings.seeds[n]}' for n in names)}) at the {scale} scale into "
-        f"{settings.out}")
-    machine = describe_machine(matmul_repeats=3).describe()
-    say(f"this machine: {machine}")
     try:
+        if scale == "cpu":  # once, here, and not in each process of --gpu all
+            _ensure_synthetic(settings, say)
+        baseline = _constant_baseline(settings, say)
+        say(f"the constant baseline ({baseline['disparity']:.2f} px everywhere): > 3 px {baseline['bad3']:.2f} %, "
+            f"EPE {baseline['epe']:.3f} px")
+        if gpu == "all":
+            return _one_process_per_device(settings, say)
+        jobs = settings.jobs()
+        say(f"{len(jobs)} jobs ({', '.join(f'{n} x{settings.seeds[n]}' for n in names)}) at the {scale} scale "
+            f"into {settings.out}")
+        machine = describe_machine(matmul_repeats=3).describe()
+        say(f"this machine: {machine}")
         _run_jobs(settings, jobs, machine, say)
     except KeyboardInterrupt:  # outside training (whose SIGINT stops after a snapshot): the test, the files
         raise ReproduceStopped(signal.SIGINT) from None
