@@ -136,10 +136,10 @@ CLAIMS = (
 )
 
 # The CPU scale's one schedule for every row (docs/reproduction.md): Adam at the demo's rate, halved at 1500 and
-# 2500 iterations, 3500 in all. On the demo's curve MSFNet leaves its plateau (about 2.9 px) once the rate halves
-# and is below 2 px after about 2850 iterations; a first run of 2500 iterations (halved at 1000 and 2000) ended
-# at 2.23 px.
-CPU_SCHEDULE = {"base_lr": 0.0005, "stepvalues": (1500, 2500), "gamma": 0.5, "max_iter": 3500, "snapshot": 250}
+# 2500 iterations, 6000 in all. MSFNet's plateau is the constant baseline, and the rate does not shorten it; the
+# iterations it takes to leave it depend on the seed: about 2000 for seed 1, 5500 for seed 3 (below 2 px first at
+# 5500, measured by continuing its 3500-iteration run), so 6000 puts the slowest seed measured past it.
+CPU_SCHEDULE = {"base_lr": 0.0005, "stepvalues": (1500, 2500), "gamma": 0.5, "max_iter": 6000, "snapshot": 250}
 CPU_BATCH, CPU_CROP = 2, (128, 128)
 
 SOLVER_TEMPLATE = """# {description}: the reproduction's {scale}-scale job, seed {seed} (msfnet-caffe reproduce).
