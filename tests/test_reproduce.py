@@ -204,6 +204,14 @@ def test_paper_scale_jobs_use_the_solvers_of_prototxt_with_three_fields_changed(
         assert 'list_file: "lists/test.txt"' in train and f"seed: {job.seed}" in train
 
 
+def test_the_cpu_schedule_scaled_to_few_iterations_keeps_its_steps_increasing():
+    assert reproduce._cpu_schedule(None) == reproduce.CPU_SCHEDULE
+    for iterations in range(1, 40):
+        steps = reproduce._cpu_schedule(iterations)["stepvalues"]
+        assert list(steps) == sorted(set(steps)) and all(0 < step < iterations for step in steps), (iterations, steps)
+    assert reproduce._cpu_schedule(4)["stepvalues"] == (1,)  # 1500 and 2500 of 6000 both scale to 1
+
+
 def test_seeds_per_row():
     rows = ["msfnet", "dispnetc"]
     assert parse_seeds("1", rows) == {"msfnet": 1, "dispnetc": 1}

@@ -257,7 +257,8 @@ def _cpu_schedule(iterations: int | None) -> dict:
     if iterations is None:
         return dict(CPU_SCHEDULE)
     full = CPU_SCHEDULE["max_iter"]
-    steps = tuple(step * iterations // full for step in CPU_SCHEDULE["stepvalues"])
+    # Scaled steps that coincide are one (multistep's stepvalues must increase).
+    steps = sorted({step * iterations // full for step in CPU_SCHEDULE["stepvalues"]})
     return {**CPU_SCHEDULE, "max_iter": iterations, "stepvalues": tuple(s for s in steps if 0 < s < iterations),
             "snapshot": max(1, CPU_SCHEDULE["snapshot"] * iterations // full)}
 
