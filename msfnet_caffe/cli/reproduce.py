@@ -383,13 +383,15 @@ def _check_manifest(settings: Settings) -> None:
 
 # --- running a job ----------------------------------------------------------------------------------------------
 
+def _snapshot_iteration(path: Path) -> int | None:
+    """N of a snapshot file ``snap_iter_<N>.caffemodel`` / ``.solverstate`` / ``.resume.json``; None for another."""
+    number = path.name.split(".")[0][len("snap_iter_"):]
+    return int(number) if path.name.startswith("snap_iter_") and number.isdigit() else None
+
+
 def _snapshot_iterations(job: Job) -> list[int]:
-    found = []
-    for path in job.folder.glob("snap_iter_*.solverstate"):
-        number = path.name[len("snap_iter_"):-len(".solverstate")]
-        if number.isdigit():
-            found.append(int(number))
-    return sorted(found)
+    return sorted(number for path in job.folder.glob("snap_iter_*.solverstate")
+                  if (number := _snapshot_iteration(path)) is not None)
 
 
 def _read_json(path: Path) -> dict | None:
@@ -832,12 +834,8 @@ def _run_jobs(settings: Settings, jobs: list[Job], machine: str, say) -> None:
 def _remove_earlier_snapshots(job: Job, max_iter: int, say) -> None:
     """Removes a tested job's snapshots before its final one (each about 0.6 GB for MSFNet: a whole CPU-scale run
     kept ~80 GB); the final one, which the test read and a resumed run starts from, stays."""
-    def iteration(path: Path) -> int | None:  # snap_iter_<N>.caffemodel, .solverstate, .resume.json
-        number = path.name.split(".")[0][len("snap_iter_"):]
-        return int(number) if number.isdigit() else None
-
     earlier = [path for path in job.folder.glob("snap_iter_*.*")
-               if (number := iteration(path)) is not None and number < max_iter]
+               if (number := _snapshot_iteration(path)) is not None and number < max_iter]
     size = sum(path.stat().st_size for path in earlier)
     for path in earlier:
         path.unlink()
