@@ -11,6 +11,8 @@ paper's setting. The allocator is set as ``msfnet-caffe train`` sets it
 (:func:`msfnet_caffe.runtime.allocator.cli_tuning`: the caching CPU allocator; ``MSFNET_CAFFE_MALLOC=mallopt`` takes glibc's mallopt thresholds instead,
 ``MSFNET_CAFFE_MALLOC=default`` neither).
 
+``--json PATH`` also writes every iteration's seconds there (``bench_side_by_side.py`` reads it).
+
 ``--update`` picks the solver's update path (Solver's ``fused_update``): ``fused`` (the C++ kernel, the
 default of the Solver), ``reference`` (whole-tensor torch operations) or ``both`` (the default here): the
 iterations alternate between the two on one Solver (they give the same bits), ``--iterations`` of each, and the
@@ -20,6 +22,7 @@ medians.
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
 import tempfile
 import time
@@ -53,6 +56,7 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=2)
     parser.add_argument("--iterations", type=int, default=5)
     parser.add_argument("--update", choices=["both", "fused", "reference"], default="both")
+    parser.add_argument("--json", metavar="PATH", help="also write the figures to PATH")
     args = parser.parse_args()
     h, w, n = args.height, args.width, args.batch
     # The allocator as `msfnet-caffe train` sets it (MSFNET_CAFFE_MALLOC picks another), so that the figure is
@@ -100,6 +104,12 @@ def main() -> None:
         print(f"  {'fused' if fused else 'reference'} update: {min(times[fused]):.2f} s per iteration (min), "
               f"{statistics.median(times[fused]):.2f} s (median) over {len(times[fused])}; of which the update "
               f"{min(update_times[fused]):.3f} s (min), {statistics.median(update_times[fused]):.3f} s (median)")
+    if args.json:
+        figures = {"threads": torch.get_num_threads(), "batch": n, "height": h, "width": w, "peak_gib": peak / 2**20,
+                   "paths": {("fused" if fused else "reference"): {"seconds": times[fused],
+                                                                    "update_seconds": update_times[fused]}
+                             for fused in paths}}
+        Path(args.json).write_text(json.dumps(figures, indent=1))
     if len(paths) == 2:
         print(f"  reference / fused (medians): iteration "
               f"{statistics.median(times[False]) / statistics.median(times[True]):.2f}x, update "
