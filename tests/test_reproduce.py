@@ -135,7 +135,44 @@ def test_keep_snapshots_reaches_the_reproduction_and_each_device_process(tmp_pat
     assert main(["reproduce", "--scale", "cpu", "--out", str(tmp_path)]) == 0
     assert asked["keep_snapshots"] is False
     settings = Settings("cpu", tmp_path, ["msfnet"], {"msfnet": 1}, "data/synthetic", keep_snapshots=True)
-    assert settings.command_line("0")[-1] == "--keep-snapshots" and "keep_snapshots" not in settings.manifest()
+    assert settings.command_line("0", 2)[-1] == "--keep-snapshots" and "keep_snapshots" not in settings.manifest()
+    assert settings.command_line(None, 2)[-3:-1] == ["--side-by-side-of", "2"] and "--gpu" not in \
+        settings.command_line(None, 2)
+
+
+def test_processes_side_by_side_share_the_jobs_and_stop_together(tiny_set, uninterrupted, tmp_path):
+    out = tmp_path / "out"
+    command = ["msfnet_caffe", "reproduce", *TINY, "--root", str(tiny_set), "--out", str(out), "--processes", "2"]
+    # SIGTERM to the parent alone, while its first process trains: passed on, each process stops after its
+    # snapshot (or before it started a job), and the parent exits as one reproduce stopped by it.
+    with Command(command, cwd=tmp_path, new_session=True) as run:
+        run.wait_for(r"--processes 2: 2 processes with 1 thread each take the jobs side by side")
+        wait_for_file(out / "dispnetc" / "seed1" / "snap_iter_1.solverstate", run)
+        run.process.send_signal(signal.SIGTERM)
+        assert run.process.wait(timeout=120) == 128 + signal.SIGTERM, run.rest()
+        stderr = run.rest()
+        time.sleep(0.5)
+        with pytest.raises(ProcessLookupError):  # no process of the group is left
+            os.killpg(run.process.pid, 0)
+    assert "stopped by SIGTERM after its snapshot" in stderr
+    assert not (out / "dispnetc" / "seed1" / "result.json").exists()
+    with Command(command, cwd=tmp_path) as run:
+        stderr = run.rest(timeout=600)
+    assert run.process.returncode == 0, stderr
+    # Each job trained by one process (the other left it), and the figures as one process's, bit for bit.
+    assert stderr.count("dispnetc seed 1: training from iteration") == 1
+    assert stderr.count("1stack seed 1: training") == 1
+    assert "another reproduce process is running it" in stderr
+    assert figures(out) == figures(uninterrupted)
+    assert (out / "table.md").is_file()
+
+
+def test_processes_are_for_the_cpu(tmp_path, capsys):
+    line = one_error_line(capsys, ["reproduce", "--scale", "cpu", "--out", str(tmp_path), "--processes", "2",
+                                   "--gpu", "0"])
+    assert "--processes runs jobs side by side on the CPU" in line and "--gpu 0" in line
+    line = one_error_line(capsys, ["reproduce", "--scale", "cpu", "--out", str(tmp_path), "--processes", "0"])
+    assert "--processes must be at least 1, got 0" in line
 
 
 def wait_for_file(path: Path, run: Command, timeout: float = 180) -> None:
@@ -304,3 +341,11 @@ def test_the_eta_takes_a_later_job_as_long_as_its_rows_finished_seeds(tmp_path, 
         solver.iter += 1
     # 90 iterations left here at 10 s (900 s), then 300 + 100 + 1000 s: 2300 s in all.
     assert lines[-1].endswith("10.00 s per iteration; this job's ETA 0:15:00, the reproduction's 0:38:20")
+    # One of two processes side by side: the later jobs' 1400 s are shared, 900 + 700 s.
+    progress = reproduce._Progress(lines.append, job, 1, 4, 100, later, None, interval=0.0, side_by_side=2)
+    solver.iter = 0
+    for _ in range(11):
+        progress(solver)
+        clock[0] += 10.0
+        solver.iter += 1
+    assert lines[-1].endswith("this job's ETA 0:15:00, the reproduction's 0:26:40")

@@ -283,7 +283,7 @@ def _cmd_reproduce(args: argparse.Namespace, out) -> int:
         reproduce(scale=args.scale, out=args.out, rows=args.rows.split(",") if args.rows else None, seeds=args.seeds,
                   root=args.root, train_list=args.train_list, test_list=args.test_list, iterations=args.iterations,
                   test_pairs=args.test_pairs, workers=args.workers, gpu=args.gpu,
-                  keep_snapshots=args.keep_snapshots)
+                  keep_snapshots=args.keep_snapshots, processes=args.processes, side_by_side=args.side_by_side_of)
     except ReproduceStopped as stopped:
         return 128 + stopped.signum
     return 0
@@ -320,6 +320,11 @@ def _add_reproduce_command(commands) -> None:
     command.add_argument("--gpu", metavar="N|all|cpu",
                          help="device: a CUDA id, all (one process per device, the jobs side by side) or cpu "
                               "(default: the solvers' solver_mode, the CPU at the cpu scale)")
+    command.add_argument("--processes", type=int, default=1, metavar="N",
+                         help="on the CPU: N processes side by side, each with 1/N of the threads, taking the jobs "
+                              "(default 1; 2 on two cores trains 1.36x the iterations per second)")
+    # Set by --gpu all and --processes for the processes they start: the ETA shares the later jobs among them.
+    command.add_argument("--side-by-side-of", type=int, default=1, help=argparse.SUPPRESS)
     command.add_argument("--keep-snapshots", action="store_true",
                          help="keep every snapshot of a tested job (Caffe's habit); default: only its final one")
     command.set_defaults(run=_cmd_reproduce)

@@ -29,12 +29,17 @@ command then exits with 128 + the signal. Re-run the same command, after that or
 process group: finished jobs (``result.json``) are kept, an unfinished one goes on from its last snapshot
 (exactly: the solver's resume is bit for bit), a job whose test did not finish is tested again.
 ``DIR/manifest.json`` records what was asked; a re-run with other arguments is refused, naming the difference.
-Two ``reproduce`` processes may work on one DIR at once (one per GPU, for instance): a job whose snapshot prefix
-another process holds (``train``'s lock) is left to it.
+Several ``reproduce`` processes may work on one DIR at once (one per GPU, or ``--processes``): each job is one
+process's from its first snapshot read to its result (``DIR/<row>/seed<s>/job.lock``, a ``flock`` that the kernel
+releases when its process ends, however it ends), and a job another process holds is left to it.
 
 ``--gpu N`` trains and tests every job on device N, ``--gpu all`` starts one such process per visible CUDA device
 (:func:`reproduce` with ``gpu="all"``): the jobs run side by side, one per device, each with the paper's batch,
-rather than one after another data-parallel (which would multiply the batch by the devices).
+rather than one after another data-parallel (which would multiply the batch by the devices). On the CPU,
+``--processes N`` (``processes``) starts N processes side by side in the same way, each with 1/N of this process's
+threads (``torch.get_num_threads()``, which ``OMP_NUM_THREADS`` sets): a small net's iteration does not keep
+every core busy, so two single-threaded jobs on two cores train 1.36 times the iterations per second of one
+two-threaded job (``benchmarks/bench_side_by_side.py``, docs/reproduction.md).
 
 Output, rewritten after every job: ``results.csv`` (one line per job: iterations, training seconds, > 3 px, EPE,
 the machine; the training seconds are those of the iterations that led to the final snapshot: a resumed run
@@ -207,7 +212,9 @@ class Job:
 
 @dataclasses.dataclass
 class Settings:
-    """What a reproduction asks (the manifest holds all but ``gpu``, ``keep_snapshots`` and ``out``)."""
+    """What a reproduction asks (the manifest holds all but ``gpu``, ``keep_snapshots``, ``side_by_side`` and
+    ``out``). ``side_by_side``: the processes of ``--gpu all`` or ``--processes`` this one is of (the ETA shares
+    the later jobs among them)."""
 
     scale: str
     out: Path
@@ -221,6 +228,7 @@ class Settings:
     workers: int | None = None
     gpu: str | None = None
     keep_snapshots: bool = False
+    side_by_side: int = 1
 
     def manifest(self) -> dict:
         # Paths as given (relative to the current directory, as Caffe's), so that a checkout elsewhere resumes;
@@ -231,14 +239,15 @@ class Settings:
                 "iterations": self.iterations, "test_pairs": self.test_pairs, "workers": self.workers,
                 "schedule": None if schedule is None else {**schedule, "stepvalues": list(schedule["stepvalues"])}}
 
-    def command_line(self, gpu: str) -> list[str]:
-        """The ``reproduce`` arguments of these settings, on device ``gpu``."""
+    def command_line(self, gpu: str | None, side_by_side: int) -> list[str]:
+        """The ``reproduce`` arguments of these settings, on device ``gpu`` (None: the default), for one of
+        ``side_by_side`` processes."""
         seeds = ",".join(f"{name}={count}" for name, count in self.seeds.items())
         args = ["reproduce", "--scale", self.scale, "--out", str(self.out), "--rows", ",".join(self.rows),
-                "--seeds", seeds, "--root", self.root, "--gpu", gpu]
-        for option, value in (("--train-list", self.train_list), ("--test-list", self.test_list),
+                "--seeds", seeds, "--root", self.root]
+        for option, value in (("--gpu", gpu), ("--train-list", self.train_list), ("--test-list", self.test_list),
                               ("--iterations", self.iterations), ("--test-pairs", self.test_pairs),
-                              ("--workers", self.workers)):
+                              ("--workers", self.workers), ("--side-by-side-of", side_by_side)):
             if value is not None:
                 args += [option, str(value)]
         return args + (["--keep-snapshots"] if self.keep_snapshots else [])
@@ -416,9 +425,11 @@ class _Progress:
     end of its first iteration (building the net and the first, warming-up iteration are left out)."""
 
     def __init__(self, say: Callable[[str], None], job: Job, index: int, total: int, max_iter: int,
-                 later_jobs: Sequence[tuple[int, float | None]], resumed_from: int | None, interval: float = 60.0):
+                 later_jobs: Sequence[tuple[int, float | None]], resumed_from: int | None, interval: float = 60.0,
+                 side_by_side: int = 1):
         self.say, self.job, self.index, self.total = say, job, index, total
         self.max_iter, self.later, self.interval = max_iter, list(later_jobs), interval
+        self.side_by_side = side_by_side
         self.timing = _JobTiming(job, resumed_from)
         self._start: tuple[float, int] | None = None
         self._last = 0.0
@@ -446,8 +457,9 @@ class _Progress:
         started, first = self._start
         per_iteration = (now - started) / max(solver.iter - first, 1)
         left = self.max_iter - solver.iter
+        # Processes side by side share the later jobs (each as fast as this one: the same share of the machine).
         later = sum(iterations * (measured if measured is not None else per_iteration)
-                    for iterations, measured in self.later)
+                    for iterations, measured in self.later) / self.side_by_side
         self.say(f"{self.job.label} (job {self.index} of {self.total}): iteration {solver.iter} of {self.max_iter}, "
                  f"{per_iteration:.2f} s per iteration; this job's ETA {duration(left * per_iteration)}, the "
                  f"reproduction's {duration(left * per_iteration + later)}")
@@ -752,9 +764,12 @@ def _say_to(stream: TextIO) -> Callable[[str], None]:
 def reproduce(*, scale: str, out: str | os.PathLike, rows: Sequence[str] | None = None, seeds: str = "1",
               root: str | None = None, train_list: str | None = None, test_list: str | None = None,
               iterations: int | None = None, test_pairs: int | None = None, workers: int | None = None,
-              gpu: str | None = None, keep_snapshots: bool = False, stream: TextIO | None = None) -> list[dict]:
+              gpu: str | None = None, keep_snapshots: bool = False, processes: int = 1, side_by_side: int = 1,
+              stream: TextIO | None = None) -> list[dict]:
     """Runs (or continues) the reproduction into ``out`` (see the module docstring); the finished jobs'
-    results. Raises :class:`ReproduceStopped` when a signal stopped it."""
+    results. Raises :class:`ReproduceStopped` when a signal stopped it. ``processes`` > 1: that many processes
+    side by side on the CPU; ``side_by_side``: this process is one of that many (set by ``--gpu all`` and
+    ``--processes`` for the processes they start)."""
     from msfnet_caffe.cli.timing import describe_machine
 
     stream = stream if stream is not None else sys.stderr
@@ -765,7 +780,8 @@ def reproduce(*, scale: str, out: str | os.PathLike, rows: Sequence[str] | None 
     unknown = [name for name in names if name not in ROWS]
     if unknown or len(set(names)) != len(names):
         raise UsageError(f"--rows: {', '.join(unknown) or 'a row given twice'} (the rows: {', '.join(ROWS)})")
-    for value, what in ((iterations, "--iterations"), (test_pairs, "--test-pairs")):
+    for value, what in ((iterations, "--iterations"), (test_pairs, "--test-pairs"), (processes, "--processes"),
+                        (side_by_side, "--side-by-side-of")):
         if value is not None and value < 1:
             raise UsageError(f"{what} must be at least 1, got {value}")
     settings = Settings(scale, Path(out), names, parse_seeds(seeds, names),
@@ -773,26 +789,32 @@ def reproduce(*, scale: str, out: str | os.PathLike, rows: Sequence[str] | None 
                         train_list=(train_list or "data/sceneflow_train.txt") if scale == "paper" else None,
                         test_list=(test_list or "data/sceneflow_test.txt") if scale == "paper" else None,
                         iterations=iterations, test_pairs=test_pairs, workers=workers, gpu=gpu,
-                        keep_snapshots=keep_snapshots)
+                        keep_snapshots=keep_snapshots, side_by_side=side_by_side)
+    if processes > 1 and not (gpu == "cpu" or (gpu is None and scale == "cpu")):
+        raise UsageError(f"--processes runs jobs side by side on the CPU (--scale cpu, or --gpu cpu), not on "
+                         f"{'--gpu ' + gpu if gpu else 'the paper solvers device (solver_mode)'}; for GPUs: --gpu all")
     if scale == "cpu" and (train_list or test_list):
         raise UsageError("--train-list / --test-list are Scene Flow's (--scale paper); the CPU scale reads the "
                          "synthetic set's TRAIN and TEST splits")
     _check_inputs(settings)
     _check_manifest(settings)
     try:
-        if scale == "cpu":  # once, here, and not in each process of --gpu all
+        if scale == "cpu":  # once, here, and not in each process of --gpu all or --processes
             _ensure_synthetic(settings, say)
         baseline = _constant_baseline(settings, say)
         say(f"the constant baseline ({baseline['disparity']:.2f} px everywhere): > 3 px {baseline['bad3']:.2f} %, "
             f"EPE {baseline['epe']:.3f} px")
-        if gpu == "all":
-            return _one_process_per_device(settings, say)
         jobs = settings.jobs()
-        say(f"{len(jobs)} jobs ({', '.join(f'{n} x{settings.seeds[n]}' for n in names)}) at the {scale} scale "
-            f"into {settings.out}")
-        machine = describe_machine(matmul_repeats=3).describe()
-        say(f"this machine: {machine}")
-        _run_jobs(settings, jobs, machine, say)
+        if gpu == "all":
+            _one_process_per_device(settings, say)
+        elif processes > 1:
+            _processes_on_the_cpu(settings, processes, say)
+        else:
+            say(f"{len(jobs)} jobs ({', '.join(f'{n} x{settings.seeds[n]}' for n in names)}) at the {scale} scale "
+                f"into {settings.out}")
+            machine = describe_machine(matmul_repeats=3).describe()
+            say(f"this machine: {machine}")
+            _run_jobs(settings, jobs, machine, say)
     except KeyboardInterrupt:  # outside training (whose SIGINT stops after a snapshot): the test, the files
         raise ReproduceStopped(signal.SIGINT) from None
     results = _write_tables(settings, say)
@@ -801,34 +823,52 @@ def reproduce(*, scale: str, out: str | os.PathLike, rows: Sequence[str] | None 
 
 
 def _run_jobs(settings: Settings, jobs: list[Job], machine: str, say) -> None:
-    from msfnet_caffe.solver import SnapshotPrefixInUse, read_solver_parameter
+    from msfnet_caffe.solver import SnapshotPrefixInUse, SnapshotPrefixLock
 
     for index, job in enumerate(jobs, 1):
         if (job.folder / RESULT).is_file():
             continue
-        solver_file = _write_job_files(settings, job)
-        max_iter = read_solver_parameter(solver_file).params.max_iter
-        # Every job has the same schedule; a later one takes as long per iteration as its row's finished seeds did
-        # (the rows differ: DispNetC's iteration is about half of MSFNet's), a row not measured yet as this one.
-        measured = _seconds_per_iteration(jobs)
-        later = [(max_iter, measured.get(other.row.name)) for other in jobs[index:]
-                 if not (other.folder / RESULT).is_file()]
-
-        def progress_for(resumed_from: int | None) -> _Progress:  # called in this iteration of the loop
-            return _Progress(say, job, index, len(jobs), max_iter, later, resumed_from)
-
+        job.folder.mkdir(parents=True, exist_ok=True)
+        # The whole job (its snapshots read, trained, tested) is one process's: train's lock alone would let a
+        # second process read the snapshots while the first trains, and test the job again once it is done.
         try:
-            _train_job(settings, job, solver_file, progress_for, say)
+            lock = SnapshotPrefixLock(str(job.folder / "job")).acquire()
         except SnapshotPrefixInUse:
             say(f"{job.label}: another reproduce process is running it; going on with the next job")
             continue
-        say(f"{job.label}: testing {job.prefix}_iter_{max_iter}.caffemodel ...")
-        result = _test_job(settings, job, max_iter, machine)
-        say(f"{job.label}: > 3 px {result['bad3']:.2f} %, EPE {result['epe']:.3f} px ({result['pairs']} pairs; "
-            f"the paper's row: {job.row.paper_bad3:.2f} %, {job.row.paper_epe:.2f} px)")
-        if not settings.keep_snapshots:
-            _remove_earlier_snapshots(job, max_iter, say)
-        _write_tables(settings, say)
+        try:
+            if not (job.folder / RESULT).is_file():  # it may have finished before this process took the lock
+                _run_job(settings, job, index, jobs, machine, say)
+        except SnapshotPrefixInUse:  # a train run outside reproduce with this job's snapshot prefix
+            say(f"{job.label}: another process trains it; going on with the next job")
+        finally:
+            lock.release()
+
+
+def _run_job(settings: Settings, job: Job, index: int, jobs: list[Job], machine: str, say) -> None:
+    """Trains job ``index`` (of ``jobs``) from its last snapshot, tests it, and rewrites the tables."""
+    from msfnet_caffe.solver import read_solver_parameter
+
+    solver_file = _write_job_files(settings, job)
+    max_iter = read_solver_parameter(solver_file).params.max_iter
+    # Every job has the same schedule; a later one takes as long per iteration as its row's finished seeds did
+    # (the rows differ: DispNetC's iteration is about half of MSFNet's), a row not measured yet as this one.
+    measured = _seconds_per_iteration(jobs)
+    later = [(max_iter, measured.get(other.row.name)) for other in jobs[index:]
+             if not (other.folder / RESULT).is_file()]
+
+    def progress_for(resumed_from: int | None) -> _Progress:
+        return _Progress(say, job, index, len(jobs), max_iter, later, resumed_from,
+                         side_by_side=settings.side_by_side)
+
+    _train_job(settings, job, solver_file, progress_for, say)
+    say(f"{job.label}: testing {job.prefix}_iter_{max_iter}.caffemodel ...")
+    result = _test_job(settings, job, max_iter, machine)
+    say(f"{job.label}: > 3 px {result['bad3']:.2f} %, EPE {result['epe']:.3f} px ({result['pairs']} pairs; "
+        f"the paper's row: {job.row.paper_bad3:.2f} %, {job.row.paper_epe:.2f} px)")
+    if not settings.keep_snapshots:
+        _remove_earlier_snapshots(job, max_iter, say)
+    _write_tables(settings, say)
 
 
 def _remove_earlier_snapshots(job: Job, max_iter: int, say) -> None:
@@ -854,19 +894,70 @@ def _seconds_per_iteration(jobs: Sequence[Job]) -> dict[str, float]:
     return {name: statistics.fmean(values) for name, values in measured.items()}
 
 
-def _one_process_per_device(settings: Settings, say) -> list[dict]:
+def _one_process_per_device(settings: Settings, say) -> None:
     """``--gpu all``: one ``reproduce --gpu k`` process per CUDA device on the same DIR, side by side (each takes
-    the jobs no other holds), then the tables."""
+    the jobs no other holds)."""
     import torch
 
     count = torch.cuda.device_count()
     if count == 0:
         raise UsageError("--gpu all: no CUDA device is visible")
     say(f"--gpu all: {count} processes, one per device, take the jobs side by side")
-    children = [subprocess.Popen([sys.executable, "-m", "msfnet_caffe", *settings.command_line(str(device))])
-                for device in range(count)]
-    codes = [child.wait() for child in children]
-    if any(codes):
-        raise MsfnetCaffeError(f"--gpu all: the processes of devices {[d for d, c in enumerate(codes) if c]} ended "
-                               f"with exit codes {[c for c in codes if c]} (their lines are above)")
-    return _write_tables(settings, say)
+    _side_by_side([(f"device {device}", settings.command_line(str(device), count), {}) for device in range(count)],
+                  "--gpu all")
+
+
+def _processes_on_the_cpu(settings: Settings, count: int, say) -> None:
+    """``--processes N``: N ``reproduce`` processes on the CPU on the same DIR, side by side, each with 1/N of this
+    process's threads (at least one)."""
+    import torch
+
+    threads = max(1, torch.get_num_threads() // count)
+    say(f"--processes {count}: {count} processes with {threads} thread{'s' if threads > 1 else ''} each take the "
+        f"jobs side by side ({torch.get_num_threads()} threads here)")
+    environment = {"OMP_NUM_THREADS": str(threads)}
+    _side_by_side([(f"process {index}", settings.command_line(settings.gpu, count), environment)
+                   for index in range(1, count + 1)], f"--processes {count}")
+
+
+def _side_by_side(children: Sequence[tuple[str, list[str], dict[str, str]]], option: str) -> None:
+    """Runs the ``reproduce`` processes ``children`` ((name, arguments, environment) each) at once and waits for
+    them all. SIGINT, SIGTERM and SIGHUP sent to this process are passed on to them (each stops
+    after its job's snapshot, or snapshots, as one ``reproduce``), and this process then stops as they do; a
+    signal sent to the whole group reaches them twice, which is the same (a pending signal is a flag)."""
+    received: list[int] = []
+
+    def forward(signum: int) -> None:
+        for process in processes:
+            if process.poll() is None:
+                process.send_signal(signum)
+
+    def pass_on(signum, frame) -> None:
+        received.append(signum)
+        forward(signum)
+
+    processes: list[subprocess.Popen] = []
+    previous = {}
+    for signum in (signal.SIGINT, signal.SIGTERM, getattr(signal, "SIGHUP", None)):
+        # One ignored here (a background start) stays ignored, as the children inherit it.
+        if signum is not None and signal.getsignal(signum) is not signal.SIG_IGN:
+            previous[signum] = signal.signal(signum, pass_on)
+    try:
+        for _, arguments, environment in children:
+            processes.append(subprocess.Popen([sys.executable, "-m", "msfnet_caffe", *arguments],
+                                              env={**os.environ, **environment}))
+        for signum in list(received):  # one that came while they were being started
+            forward(signum)
+        codes = [process.wait() for process in processes]
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+    # Stopped: by a signal to this process, or one sent to a child alone (its exit status is 128 + it).
+    stops = [signum for signum in (*received, *(code - 128 for code in codes))
+             if signum in (signal.SIGINT, signal.SIGTERM)]
+    if stops:
+        raise ReproduceStopped(stops[-1])
+    failed = [(name, code) for (name, _, _), code in zip(children, codes) if code]
+    if failed:
+        ended = ", ".join(f"{name} ended with exit code {code}" for name, code in failed)
+        raise MsfnetCaffeError(f"{option}: {ended} (their lines are above)")
