@@ -322,7 +322,7 @@ def _add_reproduce_command(commands) -> None:
                               "(default: the solvers' solver_mode, the CPU at the cpu scale)")
     command.add_argument("--processes", type=int, default=1, metavar="N",
                          help="on the CPU: N processes side by side, each with 1/N of the threads, taking the jobs "
-                              "(default 1; 2 on two cores trains 1.36x the iterations per second)")
+                              "(default 1; 2 on two cores trained 1.1-1.4x the iterations per second)")
     # Set by --gpu all and --processes for the processes they start: the ETA shares the later jobs among them.
     command.add_argument("--side-by-side-of", type=int, default=1, help=argparse.SUPPRESS)
     command.add_argument("--keep-snapshots", action="store_true",

@@ -38,7 +38,7 @@ releases when its process ends, however it ends), and a job another process hold
 rather than one after another data-parallel (which would multiply the batch by the devices). On the CPU,
 ``--processes N`` (``processes``) starts N processes side by side in the same way, each with 1/N of this process's
 threads (``torch.get_num_threads()``, which ``OMP_NUM_THREADS`` sets): a small net's iteration does not keep
-every core busy, so two single-threaded jobs on two cores train 1.36 times the iterations per second of one
+every core busy, so two single-threaded jobs on two cores train 1.08-1.36 times the iterations per second of one
 two-threaded job (``benchmarks/bench_side_by_side.py``, docs/reproduction.md).
 
 Output, rewritten after every job: ``results.csv`` (one line per job: iterations, training seconds, > 3 px, EPE,
